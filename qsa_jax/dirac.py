@@ -1,0 +1,219 @@
+"""The discrete quaternionic Dirac operator and the spin matrix E(ρ) (thesis Eq. 4.2–4.5, Sec. 4.4).
+
+Conventions (checked numerically, see ``errata.md``):
+
+* A quaternionic matrix is stored in real form: every quaternion entry ``q`` becomes the 4×4
+  left-multiplication block ``L(q)`` of Eq. (4.1), so ``(A λ)_t = Σ_i A_ti λ_i`` is the
+  Hamilton product with the matrix entry on the left. ``A†`` is then the real transpose.
+* In a face ``t = (i, j, k)`` (counter-clockwise) the edge opposite ``i`` is
+  ``e_i = f_k − f_j``. ``D`` (|F|×|V|) has the block ``−e_i / (2 A_t)`` at (t, i) (Eq. 4.2);
+  ``R(ρ)`` has ``ρ_i / 3`` (Eq. 4.3); the averaging operator ``B`` has ``1/3``.
+* ``E(ρ)`` is the matrix of Eq. (4.5), which equals ``A† M_F A`` with ``A = D − R(ρ)``
+  (errata 1), *not* the mesh adjoint ``A* A = M_V⁻¹ A† M_F A``. The Dirac eigenproblem (4.4) is
+  the generalised problem ``E λ = γ M_V λ``.
+* ``ρ`` may live on vertices (the thesis) or faces (Crane et al. 2011: ``ρ_i = ρ_j = ρ_t``).
+
+``vertex_mass`` and ``face_mass`` return the diagonals as vectors (length V and F); the
+quaternionic mass matrices are these diagonals times the 4×4 identity.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import sparse
+from jaxtyping import Array, ArrayLike, Complex, Float
+
+from . import quaternion as quat
+from ._assembly import block_indices, edge_vectors, pattern_block_indices, scatter_local
+from .geometry import face_areas, vertex_areas
+from .mesh import Mesh
+
+__all__ = [
+    "dirac_operator",
+    "potential_operator",
+    "averaging_operator",
+    "vertex_mass",
+    "face_mass",
+    "mesh_adjoint",
+    "spin_matrix",
+    "spin_matrix_blocks",
+    "spin_matrix_complex",
+    "quaternion_bcoo",
+    "check_rho",
+]
+
+
+def check_rho(mesh: Mesh, rho, rho_on: str = "vertex") -> jax.Array:
+    """Validate a curvature potential and return it as a float64 array.
+
+    Raises ``ValueError`` for an unknown ``rho_on``, a wrong length, or (when ``rho`` is
+    concrete) NaN/inf entries.
+    """
+    if rho_on not in ("vertex", "face"):
+        raise ValueError(f"rho_on must be 'vertex' or 'face', not {rho_on!r}")
+    n = mesh.n_vertices if rho_on == "vertex" else mesh.n_faces
+    rho = jnp.asarray(rho, dtype=jnp.float64)
+    if rho.ndim == 0:
+        rho = jnp.full((n,), rho)
+    if rho.shape != (n,):
+        raise ValueError(
+            f"rho has shape {rho.shape} but the mesh has {n} {rho_on}s; pass one value per "
+            f"{rho_on} (or rho_on={'face' if rho_on == 'vertex' else 'vertex'!r})"
+        )
+    if not isinstance(rho, jax.core.Tracer):
+        bad = np.flatnonzero(~np.isfinite(np.asarray(rho)))
+        if bad.size:
+            raise ValueError(f"rho has {bad.size} NaN or infinite entries (first at {bad[0]})")
+    return rho
+
+
+def quaternion_bcoo(qvalues: Float[ArrayLike, "P 4"], indices: Array, shape) -> sparse.BCOO:
+    """Real-form BCOO from quaternion entries and precomputed 4×4 block indices."""
+    data = quat.left_matrix(qvalues).reshape(-1)
+    return sparse.BCOO((data, indices), shape=shape, unique_indices=True)
+
+
+@functools.lru_cache(maxsize=32)
+def _face_vertex_indices(topology) -> jax.Array:
+    rows = np.repeat(np.arange(topology.n_faces), 3)
+    return jnp.asarray(block_indices(rows, topology.faces.reshape(-1), 4))
+
+
+def _face_vertex_bcoo(mesh: Mesh, qvalues) -> sparse.BCOO:
+    shape = (4 * mesh.n_faces, 4 * mesh.n_vertices)
+    return quaternion_bcoo(qvalues.reshape(-1, 4), _face_vertex_indices(mesh.topology), shape)
+
+
+@jax.jit
+def _dirac_blocks(mesh: Mesh):
+    e = edge_vectors(mesh.vertices, mesh.faces)
+    return quat.from_vector(-e / (2.0 * face_areas(mesh)[:, None, None]))
+
+
+def dirac_operator(mesh: Mesh) -> sparse.BCOO:
+    """Discrete Dirac operator ``D`` (Eq. 4.2): real BCOO of shape (4F, 4V).
+
+    Block (t, i) is ``L(−e_i / (2 A_t))`` with ``e_i`` the edge of face t opposite vertex i.
+    """
+    return _face_vertex_bcoo(mesh, _dirac_blocks(mesh))
+
+
+@functools.partial(jax.jit, static_argnames="rho_on")
+def _potential_blocks(mesh: Mesh, rho, rho_on):
+    r = rho[mesh.faces] if rho_on == "vertex" else jnp.repeat(rho[:, None], 3, axis=1)
+    return jnp.zeros((mesh.n_faces, 3, 4)).at[..., 0].set(r / 3.0)
+
+
+def potential_operator(mesh: Mesh, rho, rho_on: str = "vertex") -> sparse.BCOO:
+    """Curvature potential operator ``R(ρ)`` (Eq. 4.3): real BCOO (4F, 4V), blocks ``ρ_i/3 · I``."""
+    return _face_vertex_bcoo(mesh, _potential_blocks(mesh, check_rho(mesh, rho, rho_on), rho_on))
+
+
+def averaging_operator(mesh: Mesh) -> sparse.BCOO:
+    """Face-averaging operator ``B`` (Sec. 4.5): real BCOO (4F, 4V), blocks ``I/3``."""
+    return potential_operator(mesh, jnp.ones(mesh.n_vertices))
+
+
+def vertex_mass(mesh: Mesh) -> Float[Array, " V"]:
+    """Diagonal of ``M_V`` (barycentric vertex areas) as a vector of length V."""
+    return vertex_areas(mesh)
+
+
+def face_mass(mesh: Mesh) -> Float[Array, " F"]:
+    """Diagonal of ``M_F`` (face areas) as a vector of length F."""
+    return face_areas(mesh)
+
+
+def mesh_adjoint(mesh: Mesh, A: sparse.BCOO) -> sparse.BCOO:
+    """Mesh adjoint ``A* = M_V⁻¹ A† M_F`` (Sec. 4.4) of a real-form face-to-vertex operator.
+
+    Parameters
+    ----------
+    A : BCOO (4F, 4V)
+        e.g. :func:`dirac_operator`. (``A†`` is the real transpose of the real form.)
+
+    Returns
+    -------
+    BCOO (4V, 4F)
+    """
+    if A.shape != (4 * mesh.n_faces, 4 * mesh.n_vertices):
+        raise ValueError(f"A must have shape (4F, 4V) = {(4 * mesh.n_faces, 4 * mesh.n_vertices)}")
+    mv = jnp.repeat(vertex_mass(mesh), 4)
+    mf = jnp.repeat(face_mass(mesh), 4)
+    At = A.T
+    rows, cols = At.indices[:, 0], At.indices[:, 1]
+    return sparse.BCOO((At.data * mf[cols] / mv[rows], At.indices), shape=At.shape)
+
+
+@functools.partial(jax.jit, static_argnames="rho_on")
+def _spin_blocks(mesh: Mesh, rho, rho_on: str) -> Float[Array, "P 4"]:
+    e = edge_vectors(mesh.vertices, mesh.faces)  # (F, 3, 3)
+    area = face_areas(mesh)[:, None, None]
+    r = rho[mesh.faces] if rho_on == "vertex" else jnp.repeat(rho[:, None], 3, axis=1)
+    ea, eb = e[:, :, None, :], e[:, None, :, :]
+    ra, rb = r[:, :, None, None], r[:, None, :, None]
+    # Eq. (4.5): −e_a e_b/(4A) + (ρ_a e_b − ρ_b e_a)/6 + A ρ_a ρ_b / 9, with the product of
+    # imaginary quaternions e_a e_b = −e_a·e_b + e_a × e_b.
+    real = jnp.sum(ea * eb, axis=-1) / (4.0 * area) + area * r[:, :, None] * r[:, None, :] / 9.0
+    imag = -jnp.cross(ea, eb) / (4.0 * area[..., None]) + (ra * eb - rb * ea) / 6.0
+    local = jnp.concatenate([real[..., None], imag], axis=-1)  # (F, 3, 3, 4)
+    return scatter_local(mesh.topology, local)
+
+
+def spin_matrix_blocks(mesh: Mesh, rho, rho_on: str = "vertex") -> Float[Array, "P 4"]:
+    """Quaternion entries of ``E(ρ)`` (Eq. 4.5) on ``mesh.topology``'s V×V block pattern.
+
+    Entry ``p`` sits at block (``topology.pattern_rows[p]``, ``topology.pattern_cols[p]``);
+    both triangles are stored, and ``E_ji = conj(E_ij)``. Assembled face by face and summed
+    into the fixed pattern (no matrix products, no sorting): this is what solvers consume.
+    """
+    return _spin_blocks(mesh, check_rho(mesh, rho, rho_on), rho_on)
+
+
+def spin_matrix(mesh: Mesh, rho, rho_on: str = "vertex") -> sparse.BCOO:
+    """The spin matrix ``E(ρ) = A† M_F A``, ``A = D − R(ρ)`` (Eq. 4.5, errata 1): real BCOO (4V, 4V).
+
+    Real symmetric positive semidefinite; ``E(0)`` has the constant quaternions as its kernel.
+    The Dirac eigenproblem (4.4) written symmetrically is ``E λ = γ M_V λ``.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    rho : array (V,) or (F,), or a scalar
+        Curvature potential per vertex (thesis) or per face (Crane et al. 2011).
+    rho_on : {"vertex", "face"}
+
+    Example
+    -------
+    >>> import trimesh, numpy as np
+    >>> s = trimesh.creation.icosphere(2); mesh = Mesh(s.vertices, s.faces)
+    >>> E = spin_matrix(mesh, np.zeros(mesh.n_vertices)).todense()
+    >>> float(abs(E @ np.tile([1., 0, 0, 0], mesh.n_vertices)).max()) < 1e-12
+    True
+    """
+    values = spin_matrix_blocks(mesh, rho, rho_on)
+    n = 4 * mesh.n_vertices
+    return quaternion_bcoo(values, pattern_block_indices(mesh.topology, 4), (n, n))
+
+
+@jax.jit
+def _complex_blocks(qvalues):
+    return quat.complex_matrix(qvalues).reshape(-1)
+
+
+def spin_matrix_complex(mesh: Mesh, rho, rho_on: str = "vertex") -> sparse.BCOO:
+    """``E(ρ)`` in complex Hermitian form: BCOO (2V, 2V) of complex128.
+
+    Each quaternion entry ``q = z1 + j z2`` (``z1 = w + x i``, ``z2 = y − z i``) becomes the
+    block ``[[z1, −z̄2], [z2, z̄1]]`` and a quaternion vector ``λ_i`` the pair ``(z1, z2)``
+    (:func:`qsa_jax.quaternion.to_complex`). Same spectrum as the real form with multiplicity
+    2 instead of 4, and half the memory: this is the form the factorisations use.
+    """
+    values = spin_matrix_blocks(mesh, rho, rho_on)
+    n = 2 * mesh.n_vertices
+    return sparse.BCOO((_complex_blocks(values), pattern_block_indices(mesh.topology, 2)),
+                       shape=(n, n), unique_indices=True)
