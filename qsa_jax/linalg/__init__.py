@@ -1,0 +1,53 @@
+"""Sparse linear algebra of qsa_jax: differentiable solves and eigenpairs.
+
+Host back ends (CHOLMOD via cvxopt or scikit-sparse, SuperLU) run inside
+``jax.pure_callback`` with a cached factorization and a ``custom_vjp``; the
+pure-JAX back end (``backend="jax"``) is matrix-free PCG/LOBPCG for GPUs.
+
+Conventions: quaternions are (..., 4) arrays (w, x, y, z) with the Hamilton
+product; every operator is the Hermitian part of the assembled matrix, so
+store both triangles (see :mod:`qsa_jax.linalg._pattern`).
+"""
+from ._backends import (
+    AbstractBackend,
+    CholmodCvxopt,
+    CholmodScikit,
+    Factor,
+    JaxPCG,
+    SuperLU,
+    available_backends,
+    get_backend,
+)
+from ._cache import clear_cache, counters, reset_counters, set_cache_size
+from ._eigen import EigenInfo, smallest_eigenpair
+from ._errors import ConvergenceError, ConvergenceWarning, FactorizationError
+from ._pattern import QuaternionPattern, SparsePattern
+from ._quaternion import complex_to_quaternion, quaternion_to_complex
+from ._solve import laplacian_solve, quaternion_solve, solve
+
+__all__ = [
+    "AbstractBackend",
+    "CholmodCvxopt",
+    "CholmodScikit",
+    "ConvergenceError",
+    "ConvergenceWarning",
+    "EigenInfo",
+    "Factor",
+    "FactorizationError",
+    "JaxPCG",
+    "QuaternionPattern",
+    "SparsePattern",
+    "SuperLU",
+    "available_backends",
+    "clear_cache",
+    "complex_to_quaternion",
+    "counters",
+    "get_backend",
+    "laplacian_solve",
+    "quaternion_solve",
+    "quaternion_to_complex",
+    "reset_counters",
+    "set_cache_size",
+    "smallest_eigenpair",
+    "solve",
+]
