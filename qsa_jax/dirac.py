@@ -61,7 +61,8 @@ def check_rho(mesh: Mesh, rho, rho_on: str = "vertex") -> jax.Array:
         rho = jnp.full((n,), rho)
     if rho.shape != (n,):
         raise ValueError(
-            f"rho has shape {rho.shape} but the mesh has {n} {rho_on}s; pass one value per "
+            f"rho has shape {rho.shape} but the mesh has {n} "
+            f"{'vertices' if rho_on == 'vertex' else 'faces'}; pass one value per "
             f"{rho_on} (or rho_on={'face' if rho_on == 'vertex' else 'vertex'!r})"
         )
     if not isinstance(rho, jax.core.Tracer):

@@ -534,9 +534,12 @@ def _check_obj_triangles(path: str):
 
 
 def save_mesh(path: str | os.PathLike, mesh: Mesh, *, overwrite: bool = False) -> None:
-    """Write a mesh as OBJ, OFF, PLY or STL; vertex order and count are kept.
+    """Write a mesh as OBJ, OFF, PLY or STL; vertex order and count are kept (except STL).
 
-    OBJ and OFF are written with 17 significant digits, so a round trip is exact.
+    OBJ and OFF are written with 17 significant digits, so a round trip is exact. PLY (through
+    trimesh) stores the coordinates as 32-bit floats, so a round trip rounds them to float32.
+    STL stores float32 corners per triangle and no vertex list: :func:`load_mesh` merges the
+    corners again, which keeps the vertex count but not the vertex order.
 
     Raises
     ------
