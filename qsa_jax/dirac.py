@@ -28,7 +28,7 @@ from jax.experimental import sparse
 from jaxtyping import Array, ArrayLike, Complex, Float
 
 from . import quaternion as quat
-from ._assembly import block_indices, edge_vectors, pattern_block_indices, scatter_local
+from ._assembly import block_indices, edge_vectors, pattern_block_indices
 from .geometry import face_areas, vertex_areas
 from .mesh import Mesh
 
@@ -150,19 +150,36 @@ def mesh_adjoint(mesh: Mesh, A: sparse.BCOO) -> sparse.BCOO:
     return sparse.BCOO((At.data * mf[cols] / mv[rows], At.indices), shape=At.shape)
 
 
+@functools.lru_cache(maxsize=32)
+def _half_edge_forward(topology) -> np.ndarray:
+    """(F, 3) bool: the half-edge opposite corner c runs from the lower to the higher index."""
+    f = topology.faces
+    return f[:, [1, 2, 0]] < f[:, [2, 0, 1]]
+
+
 @functools.partial(jax.jit, static_argnames="rho_on")
 def _spin_blocks(mesh: Mesh, rho, rho_on: str) -> Float[Array, "P 4"]:
-    e = edge_vectors(mesh.vertices, mesh.faces)  # (F, 3, 3)
-    area = face_areas(mesh)[:, None, None]
+    t = mesh.topology
+    e = edge_vectors(mesh.vertices, mesh.faces)  # (F, 3, 3): e[:, c] opposite corner c
+    area = face_areas(mesh)[:, None]
     r = rho[mesh.faces] if rho_on == "vertex" else jnp.repeat(rho[:, None], 3, axis=1)
-    ea, eb = e[:, :, None, :], e[:, None, :, :]
-    ra, rb = r[:, :, None, None], r[:, None, :, None]
-    # Eq. (4.5): −e_a e_b/(4A) + (ρ_a e_b − ρ_b e_a)/6 + A ρ_a ρ_b / 9, with the product of
-    # imaginary quaternions e_a e_b = −e_a·e_b + e_a × e_b.
-    real = jnp.sum(ea * eb, axis=-1) / (4.0 * area) + area * r[:, :, None] * r[:, None, :] / 9.0
-    imag = -jnp.cross(ea, eb) / (4.0 * area[..., None]) + (ra * eb - rb * ea) / 6.0
-    local = jnp.concatenate([real[..., None], imag], axis=-1)  # (F, 3, 3, 4)
-    return scatter_local(mesh.topology, local)
+    # Eq. (4.5) per face and corner pair (a, b): −e_a e_b/(4A) + (ρ_a e_b − ρ_b e_a)/6 + A ρ_a ρ_b/9
+    # with e_a e_b = −e_a·e_b + e_a × e_b. The local matrix is Hermitian, so only the pairs
+    # (c+1, c+2) — one per half-edge — and the (real) diagonal are computed.
+    ea, eb = e[:, [1, 2, 0]], e[:, [2, 0, 1]]
+    ra, rb = r[:, [1, 2, 0]], r[:, [2, 0, 1]]
+    real = jnp.sum(ea * eb, -1) / (4 * area) + area * ra * rb / 9
+    imag = -jnp.cross(ea, eb) / (4 * area[..., None]) + (ra[..., None] * eb - rb[..., None] * ea) / 6
+    # orient every half-edge's block as the entry (lower index, higher index): E_ba = conj(E_ab)
+    imag = jnp.where(_half_edge_forward(t)[..., None], imag, -imag)
+    edge_real = jax.ops.segment_sum(real.reshape(-1), t.face_edges.reshape(-1), len(t.edges))
+    edge_imag = jax.ops.segment_sum(imag.reshape(-1, 3), t.face_edges.reshape(-1), len(t.edges))
+    diag = jax.ops.segment_sum((jnp.sum(e * e, -1) / (4 * area) + area * r**2 / 9).reshape(-1),
+                               mesh.faces.reshape(-1), t.n_vertices)
+    real_all = jnp.concatenate([diag, edge_real, edge_real])
+    imag_all = jnp.concatenate([jnp.zeros((t.n_vertices, 3)), edge_imag, -edge_imag])
+    order = t.pattern_source
+    return jnp.concatenate([real_all[order, None], imag_all[order]], axis=1)
 
 
 def spin_matrix_blocks(mesh: Mesh, rho, rho_on: str = "vertex") -> Float[Array, "P 4"]:

@@ -77,6 +77,9 @@ class Topology:
     pattern_rows, pattern_cols : (P,) int64
         The V×V sparsity pattern of every vertex–vertex operator (the diagonal plus both
         directions of every edge), sorted row-major.
+    pattern_source : (P,) int64
+        Pattern entry ``p`` is entry ``pattern_source[p]`` of the list [diagonal (V entries),
+        edges a→b (E), edges b→a (E)], so per-edge values become pattern values by one gather.
     corner_pairs : (F, 3, 3) int64
         Position in the pattern of the entry (faces[t, a], faces[t, b]); a face's 3×3 local
         matrix is scattered into the pattern through it.
@@ -211,11 +214,13 @@ class Topology:
         key = rows * V + cols
         order = np.argsort(key)
         self.pattern_rows, self.pattern_cols = rows[order], cols[order]
+        # pattern entry p holds [diagonal (V), edges a→b (E), edges b→a (E)][pattern_source[p]]
+        self.pattern_source = order
         sorted_key = key[order]
         f = self.faces
         pair_key = f[:, :, None] * V + f[:, None, :]
         self.corner_pairs = np.searchsorted(sorted_key, pair_key)
-        for a in (self.pattern_rows, self.pattern_cols, self.corner_pairs):
+        for a in (self.pattern_rows, self.pattern_cols, self.pattern_source, self.corner_pairs):
             a.setflags(write=False)
 
     # -- identity -----------------------------------------------------------------------------
