@@ -200,38 +200,58 @@ def _place(mesh: Mesh, positions, placement: str):
     return centroid + scale * centred
 
 
-def _pipeline(mesh, rho, *, rho_on, normalize, generalized, placement, tol, max_iter, backend,
-              mark=lambda stage, value: value):
-    """The spin transformation, stage by stage; ``mark`` sees each stage's output (for timing)."""
-    t = mesh.topology
+def _assemble(mesh, rho, rho_on, normalize):
     rho = normalize_rho(mesh, rho, rho_on=rho_on, method=normalize)
-    values = mark("assemble", spin_matrix_blocks(mesh, rho, rho_on))
+    return rho, spin_matrix_blocks(mesh, rho, rho_on)
+
+
+def _eigen(mesh, values, generalized, tol, max_iter, backend):
     mass = vertex_areas(mesh)
     eig_mass = mass if generalized else jnp.ones_like(mass)
-    lam, gamma, info = mark("eigen", linalg.smallest_eigenpair(
-        vertex_pattern(t), values, eig_mass, tol=tol, max_iter=max_iter, backend=backend))
-    lam = canonical_eigenvector(eig_mass, lam)
+    lam, gamma, info = linalg.smallest_eigenpair(
+        vertex_pattern(mesh.topology), values, eig_mass, tol=tol, max_iter=max_iter,
+        backend=backend)
+    return canonical_eigenvector(eig_mass, lam), gamma, info
+
+
+def _edges(mesh, lam):
     new_edges = transform_edges(mesh, lam)
-    rhs = mark("edges", poisson_rhs(mesh, new_edges))
-    raw = mark("poisson", linalg.laplacian_solve(
-        _scalar_pattern(t), cotan_laplacian_values(mesh), rhs, backend=backend))
+    return new_edges, poisson_rhs(mesh, new_edges)
+
+
+def _poisson(mesh, rhs, backend):
+    t = mesh.topology
+    return linalg.laplacian_solve(_scalar_pattern(t), cotan_laplacian_values(mesh), rhs,
+                                  backend=backend)
+
+
+def _pipeline(mesh, rho, *, rho_on, normalize, generalized, placement, tol, max_iter, backend,
+              stage=lambda name, f: f):
+    """The spin transformation; ``stage(name, f)`` may wrap each stage (for timing)."""
+    rho, values = stage("assemble", _assemble)(mesh, rho, rho_on, normalize)
+    lam, gamma, info = stage("eigen", _eigen)(mesh, values, generalized, tol, max_iter, backend)
+    new_edges, rhs = stage("edges", _edges)(mesh, lam)
+    raw = stage("poisson", _poisson)(mesh, rhs, backend)
     return SpinResult(
-        vertices=mark("place", _place(mesh, raw, placement)),
+        vertices=stage("place", _place)(mesh, raw, placement),
         lam=lam,
         eigenvalue=gamma,
         residual=info.residual,
         iterations=info.iterations,
         poisson_residual=_poisson_residual(mesh, raw, new_edges),
         rho=rho,
-        topology=t,
+        topology=mesh.topology,
     )
 
 
-_spin_jit = jax.jit(
-    _pipeline,
-    static_argnames=("rho_on", "normalize", "generalized", "placement", "tol", "max_iter",
-                     "backend", "mark"),
-)
+_OPTIONS = ("rho_on", "normalize", "generalized", "placement", "tol", "max_iter", "backend")
+_spin_jit = jax.jit(_pipeline, static_argnames=_OPTIONS + ("stage",))
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted_stage(f):
+    # every stage's options are hashable Python values: mark all non-array arguments static
+    return jax.jit(f, static_argnums=tuple(range(2, f.__code__.co_argcount)))
 
 
 def spin_transform(
@@ -300,16 +320,18 @@ def spin_transform(
                    placement=placement, tol=float(tol), max_iter=int(max_iter), backend=backend)
     if progress is None:
         return _spin_jit(mesh, rho, **options)
-    clock = [time.perf_counter()]
+    def stage(name, f):
+        jitted = _jitted_stage(f)
 
-    def mark(stage, value):
-        jax.block_until_ready(value)
-        now = time.perf_counter()
-        progress(stage, now - clock[0])
-        clock[0] = now
-        return value
+        def timed(*args):
+            start = time.perf_counter()
+            out = jax.block_until_ready(jitted(*args))
+            progress(name, time.perf_counter() - start)
+            return out
 
-    return _pipeline(mesh, rho, mark=mark, **options)
+        return timed
+
+    return _pipeline(mesh, rho, stage=stage, **options)
 
 
 def spin_diagnostics(source: Mesh, result: SpinResult) -> dict[str, float]:
