@@ -1,0 +1,118 @@
+"""The ``qsa`` command line: outputs against the library, one-line errors with exit status 2,
+and inputs never overwritten."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from qsa_jax import geometry
+from qsa_jax.cli import evaluate_expression, main
+from qsa_jax.mesh import Mesh, load_mesh, mesh_info, save_mesh
+
+
+@pytest.fixture
+def sphere_file(tmp_path):
+    s = trimesh.creation.icosphere(3)
+    path = tmp_path / "sphere.obj"
+    save_mesh(path, Mesh(s.vertices * 1.7, s.faces))
+    return path
+
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_info_prints_topology(sphere_file, capsys):
+    assert main(["info", str(sphere_file)]) == 0
+    out = capsys.readouterr().out
+    info = mesh_info(load_mesh(sphere_file))
+    assert f"vertices      {info.n_vertices}" in out
+    assert "genus         0" in out and "outward" in out
+    assert abs(float(out.split("area")[1].split()[0]) - 4 * np.pi * 1.7**2) < 0.02 * 4 * np.pi * 1.7**2
+
+
+def test_curvature_file_matches_library(sphere_file, tmp_path, capsys):
+    out = tmp_path / "h.txt"
+    assert main(["curvature", str(sphere_file), "-o", str(out)]) == 0
+    mesh = load_mesh(sphere_file)
+    np.testing.assert_allclose(np.loadtxt(out), np.asarray(geometry.mean_curvature(mesh)), rtol=1e-15)
+    half = tmp_path / "hd.npy"
+    assert main(["curvature", str(sphere_file), "-o", str(half), "--half-density"]) == 0
+    np.testing.assert_allclose(np.load(half),
+                               np.asarray(geometry.mean_curvature_half_density(mesh)), rtol=1e-15)
+
+
+def test_errors_are_one_line_with_status_2(sphere_file, tmp_path, capsys):
+    before = _digest(sphere_file)
+    cases = [
+        ["info", str(tmp_path / "missing.obj")],
+        ["curvature", str(sphere_file), "-o", str(sphere_file)],  # would replace the input
+        ["curvature", str(sphere_file), "-o", str(sphere_file), "--overwrite"],
+        ["spin", str(sphere_file), "--rho", "__import__('os')", "-o", str(tmp_path / "a.obj")],
+        ["spin", str(sphere_file), "--rho", "sin(x", "-o", str(tmp_path / "a.obj")],
+        ["spin", str(sphere_file), "--rho", "log(x - 10)", "-o", str(tmp_path / "a.obj")],
+    ]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith(f"qsa {argv[0]}: error:"), err
+    assert _digest(sphere_file) == before
+
+
+def test_wrong_rho_length_and_open_mesh(tmp_path, capsys):
+    s = trimesh.creation.icosphere(2)
+    closed = tmp_path / "s.obj"
+    save_mesh(closed, Mesh(s.vertices, s.faces))
+    rho = tmp_path / "rho.txt"
+    np.savetxt(rho, np.zeros(7))
+    assert main(["spin", str(closed), "--rho", str(rho), "-o", str(tmp_path / "o.obj")]) == 2
+    assert "7" in capsys.readouterr().err
+    opened = tmp_path / "open.obj"
+    save_mesh(opened, Mesh(s.vertices, s.faces[1:]))
+    assert main(["spin", str(opened), "--rho", "x", "-o", str(tmp_path / "o.obj")]) == 2
+    assert "boundary" in capsys.readouterr().err
+
+
+def test_spin_writes_the_library_result(sphere_file, tmp_path, capsys):
+    from qsa_jax.spin import spin_transform
+
+    out = tmp_path / "spun.obj"
+    expr = "2*sin(2*x)*cos(y)"
+    assert main(["spin", str(sphere_file), "--rho", expr, "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "iterations" in text and "time per stage" in text
+    mesh = load_mesh(sphere_file)
+    expected = spin_transform(mesh, evaluate_expression(expr, np.asarray(mesh.vertices))).vertices
+    np.testing.assert_allclose(np.asarray(load_mesh(out).vertices), np.asarray(expected),
+                               atol=1e-9 * 1.7)
+    # an existing output is kept unless --overwrite
+    assert main(["spin", str(sphere_file), "--rho", expr, "-o", str(out)]) == 2
+
+
+def test_expression_is_evaluated_exactly_and_safely():
+    p = np.random.default_rng(0).standard_normal((50, 3))
+    np.testing.assert_array_equal(evaluate_expression("4*sin(5*x)*sin(5*y)*sin(5*z)", p),
+                                  4 * np.sin(5 * p[:, 0]) * np.sin(5 * p[:, 1]) * np.sin(5 * p[:, 2]))
+    np.testing.assert_array_equal(evaluate_expression("2", p), np.full(50, 2.0))
+    for bad in ["x.__class__", "open('f')", "[x for x in y]", "lambda: 1", "exp(1000*x)"]:
+        with pytest.raises(ValueError):
+            evaluate_expression(bad, p)
+
+
+def test_demo_console_script(tmp_path):
+    """`qsa demo` as installed (the README's demo command runs it)."""
+    proc = subprocess.run([sys.executable, "-m", "qsa_jax.cli", "demo", "--output-dir",
+                           str(tmp_path), "--subdivisions", "3"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    residual = float(proc.stdout.split("relative residual")[1].split(",")[0])
+    assert residual <= 1e-10
+    spun = load_mesh(tmp_path / "demo_spin.obj")
+    assert spun.n_vertices == 642
+    assert (tmp_path / "demo_spin.png").stat().st_size > 10_000
