@@ -1,0 +1,183 @@
+"""Fitting ρ from target shapes and the inverse problem E → ρ (thesis Ch. 3.4, 7.3)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from qsa_jax import Mesh, MeshError, spin_transform
+from qsa_jax import dirac, geometry
+from qsa_jax.fit import (
+    fit_curvature_potential,
+    half_density_potential,
+    procrustes_align,
+    recover_curvature_potential,
+    shape_distance,
+)
+
+from conftest import load_shared as shared_mesh
+
+
+def _unit(mesh: Mesh) -> Mesh:
+    v = np.asarray(mesh.vertices)
+    c = v.mean(0)
+    return mesh.with_vertices((v - c) / np.abs(v - c).max())
+
+
+def _smooth_rho(mesh: Mesh, amplitude=2.0):
+    x, y, z = np.asarray(mesh.vertices).T
+    return amplitude * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z)
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    s = trimesh.creation.icosphere(3)
+    x, y, _ = s.vertices.T
+    return Mesh(s.vertices * (1 + 0.1 * np.sin(3 * x) * np.cos(2 * y))[:, None], s.faces)
+
+
+# -- alignment --------------------------------------------------------------------------------
+def test_procrustes_recovers_a_similarity():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((200, 3))
+    rot = Rotation.random(random_state=1).as_matrix()
+    y = 2.5 * x @ rot.T + np.array([1.0, -2.0, 0.5])
+    w = rng.uniform(0.5, 2.0, 200)
+    aligned, (s, r, t) = procrustes_align(x, y, w)
+    np.testing.assert_allclose(np.asarray(aligned), y, atol=1e-12)
+    np.testing.assert_allclose(float(s), 2.5, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(r), rot, atol=1e-13)
+    assert float(shape_distance(x, y, w)) < 1e-13
+    # a reflection is not a rotation: the distance stays positive
+    assert float(shape_distance(x * np.array([1, 1, -1]), y, w)) > 0.1
+
+
+# -- inverse problem (Sec. 7.3) ---------------------------------------------------------------
+@pytest.mark.parametrize("name", ["crane_spot.obj", "tosca_wolf0.off"])
+def test_recover_rho_from_spin_matrix(name):
+    mesh = _unit(shared_mesh(name))
+    rho = _smooth_rho(mesh, 3.0)
+    for E in (dirac.spin_matrix(mesh, rho), dirac.spin_matrix_blocks(mesh, rho)):
+        rec = recover_curvature_potential(mesh, E)
+        err = np.abs(rec.rho - rho).max()
+        print(f"{name}: |ρ − ρ_true|∞ = {err:.2e}, residual {rec.residual:.2e}, "
+              f"initial {rec.initial_residual:.2e}, LM steps {rec.steps}")
+        assert rec.valid and rec.residual < 1e-12
+        assert err <= 1e-10
+
+
+def test_perturbed_matrix_is_not_rho_valid():
+    mesh = _unit(shared_mesh("crane_spot.obj"))
+    blocks = np.asarray(dirac.spin_matrix_blocks(mesh, _smooth_rho(mesh)))
+    noise = np.random.default_rng(0).standard_normal(blocks.shape) * 1e-4 * np.abs(blocks).mean()
+    t = mesh.topology
+    # keep it Hermitian: E_ji = conj(E_ij), so only the ρ-structure is broken
+    rec = recover_curvature_potential(mesh, blocks + _hermitian(t, noise))
+    print(f"perturbed E: {rec}")
+    assert not rec.valid and rec.residual > 1e-7
+    assert "NOT ρ-valid" in str(rec)
+
+
+def _hermitian(t, noise):
+    key = {(int(r), int(c)): p for p, (r, c) in enumerate(zip(t.pattern_rows, t.pattern_cols))}
+    partner = np.array([key[(int(c), int(r))] for r, c in zip(t.pattern_rows, t.pattern_cols)])
+    conj = noise[partner] * np.array([1, -1, -1, -1])
+    sym = 0.5 * (noise + conj)
+    sym[t.pattern_rows == t.pattern_cols, 1:] = 0
+    return sym
+
+
+def test_recover_rejects_bad_shapes(bumpy):
+    with pytest.raises(ValueError, match="4V"):
+        recover_curvature_potential(bumpy, np.zeros((10, 10)))
+
+
+# -- fitting ----------------------------------------------------------------------------------
+def test_half_density_initial_guess_is_eq_3_6(bumpy):
+    """Eq. (3.6): H̃|df̃| − H|df| = ρ|df| holds to first order, so the guess tracks ρ."""
+    rho = _smooth_rho(bumpy, 1.0)
+    out = spin_transform(bumpy, rho)
+    guess = np.asarray(half_density_potential(bumpy, out.mesh))
+    corr = np.corrcoef(guess - guess.mean(), np.asarray(out.rho))[0, 1]
+    print(f"correlation of the Eq. 3.6 guess with ρ: {corr:.4f}")
+    assert corr > 0.99
+
+
+def test_round_trip_on_a_real_mesh():
+    """ρ_true → target = spin(source, ρ_true) → fit: the shape is reproduced to ≤ 1e-6 of the radius."""
+    source = _unit(shared_mesh("crane_spot.obj"))
+    rho_true = _smooth_rho(source, 1.5)
+    target = spin_transform(source, rho_true)
+    fit = fit_curvature_potential(source, target.mesh, max_steps=20)
+    rho_ref = np.asarray(target.rho)  # the true ρ after the default "mean" normalisation
+    rel = np.sqrt(np.mean((fit.rho - rho_ref) ** 2) / np.mean(rho_ref**2))
+    print(f"spot round trip: {fit.steps} steps, distance {fit.distance:.2e}, loss {fit.loss:.2e}, "
+          f"relative RMS error of ρ {rel:.2e}")
+    assert fit.distance <= 1e-6
+    assert fit.converged
+    assert rel < 1e-2
+
+
+def test_fit_reports_an_honest_loss_on_noisy_targets(bumpy):
+    rho_true = _smooth_rho(bumpy, 1.0)
+    clean = np.asarray(spin_transform(bumpy, rho_true).vertices)
+    radius = np.sqrt(np.mean(np.sum((clean - clean.mean(0)) ** 2, 1)))
+    for sigma in (1e-3, 1e-2):
+        noisy = clean + np.random.default_rng(1).standard_normal(clean.shape) * sigma * radius
+        fit = fit_curvature_potential(bumpy, noisy, max_steps=15)
+        # the reported distance is recomputed from the returned ρ
+        recomputed = float(shape_distance(spin_transform(bumpy, fit.rho, normalize="none").vertices,
+                                          noisy, geometry.vertex_areas(Mesh(noisy, bumpy.topology))))
+        to_clean = float(shape_distance(fit.vertices, clean, np.ones(len(clean))))
+        print(f"noise {sigma:.0e}: distance to noisy target {fit.distance:.2e}, to the clean "
+              f"shape {to_clean:.2e}")
+        assert abs(recomputed - fit.distance) <= 1e-9 + 1e-6 * fit.distance
+        assert 0.3 * sigma < fit.distance < 2 * sigma  # cannot fit the noise, fits the shape
+        assert to_clean < sigma
+
+
+def test_target_outside_the_conformal_class_wolf_poses():
+    """wolf0 → wolf1 is near-isometric, not conformal: fitted as well as possible, residual reported."""
+    source = _unit(shared_mesh("tosca_wolf0.off"))
+    target = shared_mesh("tosca_wolf1.off")
+    fit = fit_curvature_potential(source, target, max_steps=10)
+    start = float(shape_distance(spin_transform(source, half_density_potential(
+        source, Mesh(target.vertices, source.topology))).vertices, target.vertices,
+        geometry.vertex_areas(target)))
+    print(f"wolf0→wolf1: distance {fit.distance:.3e} after {fit.steps} steps (start {start:.3e})")
+    assert fit.distance < start
+    assert fit.distance > 1e-6  # not in the conformal class exactly
+    assert np.isfinite(fit.loss) and fit.loss > 0
+
+
+def test_bfgs_option_decreases_the_loss(bumpy):
+    target = spin_transform(bumpy, _smooth_rho(bumpy, 1.0)).mesh
+    fit = fit_curvature_potential(bumpy, target, solver="bfgs", init="zero", max_steps=25)
+    start = float(shape_distance(bumpy.vertices, target.vertices, geometry.vertex_areas(target)))
+    print(f"BFGS from ρ = 0: distance {start:.3e} → {fit.distance:.3e} in {fit.steps} steps")
+    assert fit.distance < 0.1 * start
+
+
+def test_size_regulariser_shrinks_rho(bumpy):
+    target = spin_transform(bumpy, _smooth_rho(bumpy, 1.0)).mesh
+    plain = fit_curvature_potential(bumpy, target, max_steps=8)
+    small = fit_curvature_potential(bumpy, target, size=1e-2, max_steps=8)
+    m = np.asarray(geometry.vertex_areas(bumpy))
+    norm = lambda r: np.sqrt(np.sum(m * r**2))  # noqa: E731
+    assert norm(small.rho) < norm(plain.rho)
+    assert small.distance > plain.distance
+
+
+def test_fit_input_errors(bumpy):
+    other = trimesh.creation.icosphere(2)
+    with pytest.raises(MeshError, match="same connectivity"):
+        fit_curvature_potential(bumpy, Mesh(other.vertices, other.faces))
+    with pytest.raises(MeshError, match="shape"):
+        fit_curvature_potential(bumpy, np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="solver"):
+        fit_curvature_potential(bumpy, bumpy, solver="adam")
+    opened = Mesh(bumpy.vertices, bumpy.faces[1:])
+    with pytest.raises(MeshError, match="boundary"):
+        fit_curvature_potential(opened, opened)
