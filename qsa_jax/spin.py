@@ -80,7 +80,8 @@ class SpinResult(eqx.Module):
     Attributes
     ----------
     vertices : (V, 3) transformed positions, placed as requested.
-    lam : (V, 4) the eigenvector λ (canonical gauge, M_V-normalised: Σ m_i |λ_i|² = 1).
+    lam : (V, 4) the eigenvector λ in the canonical gauge: ``Σ m_i λ_i`` real positive and
+        ``Σ m_i |λ_i|² = 1``, with ``m = M_V`` (``generalized=True``) or ``m = 1``.
     eigenvalue : γ, the smallest eigenvalue of ``E λ = γ M_V λ`` (or ``E λ = γ λ``).
     residual : relative eigen-residual reached (see :func:`qsa_jax.linalg.smallest_eigenpair`).
     iterations : eigensolver iterations.
