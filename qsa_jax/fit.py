@@ -38,12 +38,19 @@ import scipy.sparse.linalg as spla
 from jax.experimental import sparse
 
 from .dirac import check_rho, spin_matrix_blocks
-from .geometry import cotan_weights, mean_curvature_half_density, vertex_areas
+from .geometry import (
+    apply_cotan_laplacian,
+    cotan_laplacian,
+    cotan_weights,
+    mean_curvature_half_density,
+    vertex_areas,
+)
 from .mesh import Mesh, MeshError, require_sphere
 from .spin import spin_transform
 
 __all__ = [
     "FitResult",
+    "TruncatedCG",
     "fit_curvature_potential",
     "procrustes_align",
     "shape_distance",
@@ -53,6 +60,39 @@ __all__ = [
 ]
 
 _SOLVERS = ("levenberg_marquardt", "gauss_newton", "bfgs")
+
+
+class TruncatedCG(lx.AbstractLinearSolver):
+    """Conjugate gradients stopped after ``max_steps`` and accepted as they are (inexact Newton).
+
+    Gauss–Newton systems of the spin fit are very ill-conditioned (high frequencies of ρ barely
+    move the shape), so CG seldom reaches a tight tolerance; a truncated solve is still a
+    descent direction, and the trust region of Levenberg–Marquardt takes care of the rest.
+    Plain ``lineax.CG`` would report failure and stop optimistix instead.
+    """
+
+    rtol: float
+    atol: float
+    max_steps: int
+
+    def _cg(self):
+        return lx.CG(rtol=self.rtol, atol=self.atol, max_steps=self.max_steps)
+
+    def init(self, operator, options):
+        return self._cg().init(operator, options)
+
+    def compute(self, state, vector, options):
+        solution, _, stats = self._cg().compute(state, vector, options)
+        return solution, lx.RESULTS.successful, stats
+
+    def transpose(self, state, options):
+        return self._cg().transpose(state, options)
+
+    def conj(self, state, options):
+        return self._cg().conj(state, options)
+
+    def assume_full_rank(self):
+        return self._cg().assume_full_rank()
 
 
 @dataclasses.dataclass
@@ -108,6 +148,32 @@ def procrustes_align(x, y, weights):
     return scale * x @ rot.T + t, (scale, rot, t)
 
 
+def _project_off_similarities(dx, points, w):
+    """Remove from ``dx`` (V, 3) its w-weighted projection on the similarity motions of ``points``.
+
+    The motions are the 3 translations, 3 infinitesimal rotations ``ω × (p − p̄)`` and the
+    scaling ``p − p̄`` — the tangent space of the Procrustes alignment at ``points``.
+    """
+    centred = points - w @ points
+    eye = jnp.eye(3)
+    basis = [jnp.broadcast_to(eye[k], points.shape) for k in range(3)]
+    basis += [jnp.cross(eye[k], centred) for k in range(3)]
+    basis.append(centred)
+    b = jnp.stack(basis)  # (7, V, 3)
+    gram = jnp.einsum("avk,v,bvk->ab", b, w, b)
+    coeff = jnp.linalg.solve(gram, jnp.einsum("avk,v,vk->a", b, w, dx))
+    return dx - jnp.einsum("a,avk->vk", coeff, b)
+
+
+def _from_rho(mesh: Mesh, rho, mass, kappa: float):
+    """Solve ``M⁻¹(C + κM) u = ρ`` for u (host sparse solve, only for the initial point)."""
+    C = cotan_laplacian(mesh)
+    idx = np.asarray(C.indices)
+    A = sp.csc_matrix((np.asarray(C.data), (idx[:, 0], idx[:, 1])), shape=C.shape)
+    m = np.asarray(mass)
+    return jnp.asarray(spla.spsolve(A + kappa * sp.diags(m), m * np.asarray(rho)))
+
+
 def _target_scale(target, weights):
     w = weights / jnp.sum(weights)
     centred = target - w @ target
@@ -154,7 +220,8 @@ def fit_curvature_potential(
     rtol: float = 1e-10,
     atol: float = 1e-12,
     max_steps: int = 50,
-    cg_max_steps: int = 200,
+    cg_max_steps: int = 100,
+    precondition: bool = False,
     progress=None,
     **spin_options,
 ) -> FitResult:
@@ -171,7 +238,11 @@ def fit_curvature_potential(
         Optional regularisers added to the residual: ``smoothness · Σ_edges w_ij (ρ_i − ρ_j)²``
         (cotangent Dirichlet energy) and ``size · ‖ρ‖²_{M_V}`` (both relative to the area).
     rtol, atol, max_steps : optimistix termination.
-    cg_max_steps : CG iterations per (damped) Gauss–Newton step.
+    cg_max_steps : CG iterations per (damped) Gauss–Newton step (truncated CG, :class:`TruncatedCG`).
+    precondition : bool
+        Optimise over u with ρ = M⁻¹(C + κM)u instead of ρ itself, meant to undo the smoothing
+        of the ρ → shape map. Off by default: measured on a 642-vertex sphere it converged more
+        slowly than plain ρ (see the README, "Fitting").
     progress : callable ``(evaluation, seconds, loss)``, or True to print to stderr.
     **spin_options : passed to :func:`qsa_jax.spin_transform` (``normalize``, ``tol``, ...).
 
@@ -215,9 +286,13 @@ def fit_curvature_potential(
 
     def residual(rho, _):
         x = spin_transform(source, rho, **spin_options).vertices
-        _, (s, rot, t) = procrustes_align(jax.lax.stop_gradient(x), y, weights)
-        aligned = s * x @ rot.T + t
-        parts = [(jnp.sqrt(w)[:, None] * (aligned - y) / radius).reshape(-1)]
+        x_fixed = jax.lax.stop_gradient(x)
+        aligned, (s, rot, _) = procrustes_align(x_fixed, y, weights)
+        # value: the aligned residual; derivative: the change of x moved by the fixed alignment
+        # and projected off the similarity motions, which re-alignment absorbs (Kaufman's
+        # variable-projection Jacobian). Without the projection Gauss–Newton converges linearly.
+        moved = _project_off_similarities(s * (x - x_fixed) @ rot.T, aligned, w)
+        parts = [(jnp.sqrt(w)[:, None] * (aligned - y + moved) / radius).reshape(-1)]
         if smoothness:
             parts.append(edge_w * (rho[edges[:, 0]] - rho[edges[:, 1]]))
         if size:
@@ -243,15 +318,25 @@ def fit_curvature_potential(
         jax.debug.callback(record, loss)
         return loss
 
+    # Preconditioned unknowns: ρ = M⁻¹(C + κM) u. The shape responds to ρ like Δ⁻¹ (one
+    # derivative from the Dirac equation, one from integrating the edges), so in u the
+    # Gauss–Newton system is far better conditioned than in ρ (high frequencies are no longer
+    # crushed); κ = 8π/area is the first sphere eigenvalue 2/R².
+    mass = vertex_areas(source)
+    kappa = 8.0 * jnp.pi / area
+    to_rho = lambda u: (apply_cotan_laplacian(source, u) + kappa * mass * u) / mass  # noqa: E731
+    u0 = _from_rho(source, rho0, mass, float(kappa)) if precondition else rho0
+    param = to_rho if precondition else (lambda u: u)  # noqa: E731
     if solver == "bfgs":
-        sol = optx.minimise(loss_logged, optx.BFGS(rtol=rtol, atol=atol), rho0,
-                            max_steps=max_steps, throw=False)
+        sol = optx.minimise(lambda u, a: loss_logged(param(u), a), optx.BFGS(rtol=rtol, atol=atol),
+                            u0, max_steps=max_steps, throw=False)
     else:
-        linear = lx.Normal(lx.CG(rtol=1e-10, atol=1e-12, max_steps=cg_max_steps))
+        linear = lx.Normal(TruncatedCG(rtol=1e-8, atol=1e-14, max_steps=cg_max_steps))
         cls = optx.LevenbergMarquardt if solver == "levenberg_marquardt" else optx.GaussNewton
-        sol = optx.least_squares(residual_logged, cls(rtol=rtol, atol=atol, linear_solver=linear),
-                                 rho0, max_steps=max_steps, throw=False)
-    rho = sol.value
+        sol = optx.least_squares(lambda u, a: residual_logged(param(u), a),
+                                 cls(rtol=rtol, atol=atol, linear_solver=linear),
+                                 u0, max_steps=max_steps, throw=False)
+    rho = param(sol.value)
     final = spin_transform(source, rho, **spin_options)
     r = residual(rho, None)
     aligned, _ = procrustes_align(final.vertices, y, weights)
@@ -371,7 +456,7 @@ def recover_curvature_potential(mesh: Mesh, E, *, tol: float = 1e-10, max_steps:
     initial = float(jnp.linalg.norm(residual(rho0, None)))
     solver = optx.LevenbergMarquardt(
         rtol=tol * 1e-2, atol=tol * 1e-2,
-        linear_solver=lx.Normal(lx.CG(rtol=1e-12, atol=1e-14, max_steps=500)))
+        linear_solver=lx.Normal(TruncatedCG(rtol=1e-12, atol=1e-14, max_steps=500)))
     sol = optx.least_squares(residual, solver, rho0, max_steps=max_steps, throw=False)
     res = float(np.hypot(jnp.linalg.norm(residual(sol.value, None)), outside / scale))
     if initial <= res:  # LM may stall at an already exact start

@@ -34,6 +34,7 @@ __all__ = [
     "cotan_weights",
     "cotan_laplacian_values",
     "cotan_laplacian",
+    "apply_cotan_laplacian",
     "mean_curvature_normal",
     "mean_curvature",
     "mean_curvature_half_density",
@@ -151,10 +152,11 @@ def cotan_laplacian(mesh: Mesh) -> sparse.BCOO:
     return scalar_bcoo(mesh.topology, cotan_laplacian_values(mesh))
 
 
-def _apply_laplacian(mesh: Mesh, x):
+def apply_cotan_laplacian(mesh: Mesh, x):
+    """``C @ x`` for x of shape (V,) or (V, k), without forming the matrix (differentiable)."""
     t = mesh.topology
     values = cotan_laplacian_values(mesh)
-    prod = values[:, None] * x[t.pattern_cols]
+    prod = values.reshape((-1,) + (1,) * (x.ndim - 1)) * x[t.pattern_cols]
     return jax.ops.segment_sum(prod, t.pattern_rows, num_segments=t.n_vertices,
                                indices_are_sorted=True)
 
@@ -166,7 +168,7 @@ def mean_curvature_normal(mesh: Mesh) -> Float[Array, "V 3"]:
     ``H_i N_i = −1/(4 A_i) Σ_j (cot α_ij + cot β_ij)(f_j − f_i) = (C f)_i / (2 A_i)``;
     on an outward sphere of radius ``R`` it tends to ``N / R``.
     """
-    return _apply_laplacian(mesh, mesh.vertices) / (2.0 * vertex_areas(mesh)[:, None])
+    return apply_cotan_laplacian(mesh, mesh.vertices) / (2.0 * vertex_areas(mesh)[:, None])
 
 
 @jax.jit

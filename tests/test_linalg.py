@@ -249,6 +249,53 @@ def test_factor_cache_reuses_symbolic_and_numeric():
     assert c2["factorizations"] == 5 and c2["analyses"] == 1
 
 
+def test_analyses_per_pattern_are_bounded_in_steady_state():
+    pattern, values, w = laplacian(40, seed=3)
+    a = values(w) + jnp.where(jnp.arange(len(values(w))) >= 2 * len(w), 0.5, 0.0)
+    b = np.ones(40)
+    la.reset_counters()
+    for s in range(1, 7):  # six different matrices on one pattern, cache of 4
+        la.solve(pattern, a * s, b)
+    c = la.counters()
+    assert c["factorizations"] == 6 and c["analyses"] == 2  # per_structure=2 live factors, then recycled
+    la.clear_cache()
+    la.set_cache_size(4, per_structure=1)
+    la.reset_counters()
+    for s in range(1, 7):
+        la.solve(pattern, a * s, b)
+    assert la.counters()["analyses"] == 1
+    with pytest.raises(ValueError):
+        la.set_cache_size(4, per_structure=0)
+
+
+@pytest.mark.parametrize("kind", ["real", "complex", "realform"])
+def test_paired_structure_matches_generic_bit_for_bit(kind):
+    from qsa_jax.linalg._pattern import _PairedStructure, _Structure, _block_coords
+
+    pattern, qv, _ = quaternion_matrix(25, seed=4)
+    rng = np.random.default_rng(4)
+    qv = qv + 0.3 * rng.standard_normal(qv.shape)  # not Hermitian: the Hermitian part is taken
+    n = pattern.n_blocks
+    if kind == "real":
+        p = la.SparsePattern(pattern.rows, pattern.cols, (n, n))
+        entries, bs, get = qv[:, 0], 1, p.structure
+    elif kind == "complex":
+        p, entries, bs, get = pattern, pattern.complex_entries(qv), 2, pattern.complex_structure
+    else:
+        p, entries, bs, get = pattern, pattern.real_entries(qv), 4, pattern.real_structure
+    for lower in (True, False):
+        fast = get(lower)
+        assert isinstance(fast, _PairedStructure)
+        coords = (p.rows, p.cols) if bs == 1 else _block_coords(p.rows, p.cols, bs)
+        ref = _Structure(*coords, bs * n, lower, fast.is_complex, "ref")
+        diag = rng.random(bs * n)
+        assert np.array_equal(fast.indptr, ref.indptr) and np.array_equal(fast.indices, ref.indices)
+        for d in (None, diag):
+            assert np.array_equal(fast.data(entries, d), ref.data(entries, d))
+    # not paired (a missing transposed entry): the generic layout
+    assert isinstance(la.SparsePattern([0, 1, 1], [0, 1, 0], (2, 2)).structure(True), _Structure)
+
+
 # --- differentiable solves --------------------------------------------------------------------
 
 
@@ -263,7 +310,7 @@ def test_solve(name):
         x = la.solve(pattern, a, b, backend=name)
         assert x.shape == b.shape
         np.testing.assert_allclose(x, np.linalg.solve(dense, b), atol=1e-10)
-    check_grads(lambda v, b: la.solve(pattern, v, b, backend=name), (a, b), order=1, modes=["rev"])
+    check_grads(lambda v, b: la.solve(pattern, v, b, backend=name), (a, b), order=1, modes=["fwd", "rev"])
     xj = jax.jit(lambda v, b: la.solve(pattern, v, b, backend=name))(a, b)
     np.testing.assert_allclose(xj, np.linalg.solve(dense, b), atol=1e-10)
 
@@ -294,7 +341,7 @@ def test_quaternion_solve(name):
         ref = np.linalg.solve(dense, b.reshape(80, -1)).reshape(b.shape)
         np.testing.assert_allclose(x, ref, atol=1e-10)
     # raw (not Hermitian-preserving) directions too: the operator is the Hermitian part
-    check_grads(lambda q, b: la.quaternion_solve(pattern, q, b, backend=name), (qv, b), order=1, modes=["rev"])
+    check_grads(lambda q, b: la.quaternion_solve(pattern, q, b, backend=name), (qv, b), order=1, modes=["fwd", "rev"])
 
 
 @pytest.mark.parametrize("name", ALL_BACKENDS)
@@ -309,7 +356,9 @@ def test_laplacian_solve(name):
     np.testing.assert_allclose(x, ref, atol=1e-10)
     np.testing.assert_allclose(la.laplacian_solve(pattern, values(w), b[:, 0], backend=name, pin=7), ref[:, 0], atol=1e-10)
     # gradients along Laplacians (edge weights) and in b
-    check_grads(lambda w, b: la.laplacian_solve(pattern, values(w), b, backend=name), (w, b), order=1, modes=["rev"])
+    check_grads(
+        lambda w, b: la.laplacian_solve(pattern, values(w), b, backend=name), (w, b), order=1, modes=["fwd", "rev"]
+    )
 
 
 # --- eigenpairs -------------------------------------------------------------------------------
@@ -358,12 +407,16 @@ def test_lobpcg_needs_several_times_fewer_solves_than_inverse_iteration():
     mass = np.random.default_rng(11).random(120) + 0.5
     ev = dense_eig(pattern, qv, mass)[0]
     assert 0.7 < ev[0] / ev[4] < 0.9  # a small gap, like bumpy meshes (mu1 / mu5 ~ 0.78)
-    _, g1, lob = la.smallest_eigenpair(pattern, qv, mass)
+    _, g1, lob = la.smallest_eigenpair(pattern, qv, mass, method="lobpcg")
     _, g2, inv = la.smallest_eigenpair(pattern, qv, mass, method="inverse")
-    for g in (g1, g2):
+    _, g3, lan = la.smallest_eigenpair(pattern, qv, mass)  # default on the host: "lanczos"
+    for g in (g1, g2, g3):
         assert abs(float(g) - ev[0]) <= 1e-9 * ev[0]
-    assert float(lob.residual) <= 1e-10 and float(inv.residual) <= 1e-10
+    assert float(lob.residual) <= 1e-10 and float(inv.residual) <= 1e-10 and float(lan.residual) <= 1e-10
     assert 3 * int(lob.n_solves) <= int(inv.n_solves), (int(lob.n_solves), int(inv.n_solves))
+    assert int(lan.n_solves) <= int(lob.n_solves), (int(lan.n_solves), int(lob.n_solves))
+    with pytest.raises(ValueError, match="lanczos"):
+        la.smallest_eigenpair(pattern, qv, mass, method="lanczos", backend="jax")
 
 
 def test_smallest_eigenpair_convergence_policy():
@@ -427,14 +480,18 @@ def test_smallest_eigenpair_vjp_matches_finite_differences():
         return loss(lam, gamma)
 
     la.reset_counters()
-    gq, gm = jax.grad(f, argnums=(0, 1))(qv, mass)
+    gq, gm = jax.jit(jax.grad(f, argnums=(0, 1)))(qv, mass)  # (jit: eager op-by-op dispatch is slow)
     c = la.counters()
     assert c["factorizations"] == 1 and c["cache_hits"] >= 1  # backward reused the forward factor
     assert 3 <= c["adjoint_iterations"] <= 40
+    f_jit = jax.jit(f)
+    jvp = jax.jit(lambda q, m, dq, dm: jax.jvp(f, (q, m), (dq, dm))[1])
     for dq, dm in directions:
-        fd = _richardson(lambda t: float(f(qv + t * dq, mass + t * dm)), 1e-4)
+        fd = _richardson(lambda t: float(f_jit(qv + t * dq, mass + t * dm)), 1e-4)
         ad = float(jnp.sum(gq * dq) + jnp.sum(gm * dm))
         assert abs(ad - fd) <= 1e-6 * abs(fd), (ad, fd)
+        fwd = float(jvp(qv, mass, dq, dm))  # forward mode: the same derivative
+        assert abs(fwd - fd) <= 1e-6 * abs(fd), (fwd, fd)
 
 
 def test_eigenvalue_gradient_matches_perturbation_theory():
@@ -442,7 +499,7 @@ def test_eigenvalue_gradient_matches_perturbation_theory():
     rng = np.random.default_rng(14)
     mass = rng.random(25) + 0.5
     dq, dm = hermitian_direction(pattern, len(edges), rng), rng.standard_normal(25)
-    gq, gm = jax.grad(lambda q, m: la.smallest_eigenpair(pattern, q, m)[1], argnums=(0, 1))(qv, mass)
+    gq, gm = jax.jit(jax.grad(lambda q, m: la.smallest_eigenpair(pattern, q, m)[1], argnums=(0, 1)))(qv, mass)
     ev, evec = dense_eig(pattern, qv, mass)
     u = evec[:, :1]
     de = pattern.real_form(dq).toarray()
@@ -461,8 +518,9 @@ def test_jax_backend_eigenpair_gradient_matches_cholmod():
         lam, gamma, _ = la.smallest_eigenpair(pattern, q, m, backend=backend)
         return loss(lam, gamma)
 
-    ref = jax.grad(f, argnums=(0, 1))(qv, mass, "cholmod")
-    got = jax.grad(f, argnums=(0, 1))(qv, mass, "jax")
+    grad = jax.jit(jax.grad(f, argnums=(0, 1)), static_argnums=2)
+    ref = grad(qv, mass, "cholmod")
+    got = grad(qv, mass, "jax")
     for r, g in zip(ref, got):
         np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-8)
 
@@ -487,3 +545,183 @@ def test_jax_backend_reports_nonconvergence():
         warnings.simplefilter("always")
         la.laplacian_solve(pattern, values(w), np.arange(30.0), backend=la.JaxPCG(max_iter=2, on_fail="warn"))
     assert any(issubclass(r.category, la.ConvergenceWarning) for r in rec)
+
+
+# --- forward mode, transposition, batching, higher order ---------------------------------------
+
+
+def _small_problems(seed):
+    pattern, values, w = laplacian(25, seed=seed)
+    a = values(w) + jnp.where(jnp.arange(pattern.nnz) >= 2 * len(w), 0.3, 0.0)
+    rng = np.random.default_rng(seed)
+    b = rng.standard_normal((25, 2))
+    pq, qv, edges = quaternion_matrix(20, seed=seed, connection=True, shift=0.05)
+    mass = rng.random(20) + 0.5
+    return pattern, values, w, a, b, pq, qv, edges, mass
+
+
+def test_linearize_transpose_matches_vjp():
+    pattern, values, w, a, b, pq, qv, _, mass = _small_problems(18)
+    rng = np.random.default_rng(18)
+    cases = [
+        ("solve", lambda v, b: la.solve(pattern, v, b), (a, b)),
+        ("eigen", lambda q, m: la.smallest_eigenpair(pq, q, m)[:2], (qv, mass)),
+    ]
+    for name, f, args in cases:
+        y, lin = jax.linearize(f, *args)
+        ct = jax.tree_util.tree_map(lambda t: jnp.asarray(rng.standard_normal(t.shape)), y)
+        la.reset_counters()
+        got = jax.linear_transpose(lin, *args)(ct)
+        if name == "solve":
+            assert la.counters()["solves"] == 1  # the transpose is one solve with the cached factor
+        else:
+            assert la.counters()["factorizations"] == 0  # one projected PCG with the forward factor
+        ref = jax.vjp(f, *args)[1](ct)
+        for g, r in zip(got, ref):
+            np.testing.assert_allclose(g, r, rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+def test_vmap_over_derivatives():
+    pattern, values, w, a, b, pq, qv, edges, mass = _small_problems(19)
+    f = lambda v, b: la.solve(pattern, v, b)  # noqa: E731
+    la.reset_counters()
+    jf = jax.jit(jax.jacfwd(f, argnums=1))(a, b)
+    c = la.counters()
+    assert c["solves"] == 1 and c["solve_columns"] == b.size * b.shape[1]  # all tangents in one solve
+    np.testing.assert_allclose(jf, jax.jacrev(f, argnums=1)(a, b), atol=1e-12)
+    # vmap(grad) and grad(vmap) of eigenpair losses
+    wts = jnp.asarray(np.random.default_rng(19).standard_normal(20))
+
+    def g(q, m, c):
+        lam, gamma, _ = la.smallest_eigenpair(pq, q, m)
+        return c * (jnp.sum(wts * jnp.sum(lam**2, axis=-1) ** 2) + 0.1 * gamma)  # invariant under lam -> lam q
+
+    cs = jnp.array([1.0, -2.0])
+    batched = jax.jit(jax.vmap(jax.grad(g), in_axes=(None, None, 0)))(qv, mass, cs)
+    single = jax.jit(jax.grad(g))(qv, mass, 1.0)
+    np.testing.assert_allclose(batched, cs[:, None, None] * single[None], rtol=1e-8, atol=1e-12)
+    scales = jnp.array([1.0, 1.5])
+    gv = jax.grad(lambda m: jnp.sum(jax.vmap(lambda s: la.smallest_eigenpair(pq, s * qv, m)[1])(scales)))(mass)
+    ref = sum(jax.grad(lambda m: la.smallest_eigenpair(pq, s * qv, m)[1])(mass) for s in (1.0, 1.5))
+    np.testing.assert_allclose(gv, ref, rtol=1e-8, atol=1e-12)
+
+
+def test_second_derivatives():
+    pattern, values, w, a, b, pq, qv, _, mass = _small_problems(20)
+    rng = np.random.default_rng(20)
+    da, db = rng.standard_normal(a.shape), rng.standard_normal(25)
+    # Hessian-vector products (forward over reverse) against differences of gradients
+    for fun, x, dx in [
+        (lambda v: jnp.sum(la.solve(pattern, v, b[:, 0]) ** 3), a, da),
+        (lambda u: jnp.sum(la.laplacian_solve(pattern, values(w), u) ** 3), b[:, 0], db),
+        (lambda m: la.smallest_eigenpair(pq, qv, m, tol=1e-13)[1], mass, rng.standard_normal(20)),
+    ]:
+        grad = jax.jit(jax.grad(fun))
+        hv = jax.jit(lambda x, dx: jax.jvp(jax.grad(fun), (x,), (dx,))[1])(x, dx)
+        fd = (grad(x + 1e-5 * dx) - grad(x - 1e-5 * dx)) / 2e-5
+        np.testing.assert_allclose(hv, fd, rtol=1e-5, atol=1e-8 * np.abs(fd).max())
+    # d2 lam would need the derivative of the eigen pseudo-inverse: not implemented, and says so
+    with pytest.raises(NotImplementedError, match="second and higher order"):
+        jax.jvp(jax.grad(lambda m: jnp.sum(la.smallest_eigenpair(pq, qv, m)[0] ** 4)), (mass,), (mass,))
+
+
+def test_tangent_maps_tolerate_zero_filled_placeholders():
+    # optimistix's Gauss-Newton family zero-fills a linearisation for its initial state and
+    # evaluates it (the result is discarded): the tangent maps must not raise on it
+    from qsa_jax.linalg._eigen import _PseudoInverse, _EigenProblem
+    from qsa_jax.linalg._linear import apply_symmetric
+    from qsa_jax.linalg._solve import _SolveOp, _SolveProblem
+
+    pattern, values, w, a, b, pq, qv, _, mass = _small_problems(21)
+    op = _SolveOp(_SolveProblem(pattern, la.get_backend(), "real"))
+    t = jnp.ones((25, 1))
+    assert not np.any(jax.jit(lambda v, t: apply_symmetric(op, (v,), t))(jnp.zeros(pattern.nnz), t))
+    problem = _EigenProblem(pq, la.get_backend(), 1e-10, 200, 1, "lanczos", None, "raise", False, 1e-10, 500)
+    res = (jnp.zeros_like(qv), jnp.zeros(20), jnp.zeros((20, 4)), jnp.zeros(()))
+    assert not np.any(jax.jit(lambda r, t: apply_symmetric(_PseudoInverse(problem), r, t))(res, jnp.ones((20, 4))))
+    with pytest.raises(la.FactorizationError):  # the primal still raises
+        la.solve(pattern, jnp.zeros(pattern.nnz), np.ones(25))
+
+
+def test_optimistix_levenberg_marquardt_matrix_free_through_eigenpair():
+    # jac="fwd" (the default): jax.linearize, and lineax's Normal(CG) transposes the linearisation
+    import lineax as lx
+    import optimistix as optx
+
+    n = 24
+    pattern, qv, _ = quaternion_matrix(n, seed=21, connection=True, shift=0.05)
+    rng = np.random.default_rng(21)
+    mass = rng.random(n) + 0.5
+    phi = jnp.asarray(rng.random((2, n)))
+    diag = np.flatnonzero(pattern.rows == pattern.cols)
+
+    def residual(theta, target):
+        q = jnp.asarray(qv).at[diag, 0].add((jnp.exp(theta) @ phi)[pattern.rows[diag]])
+        lam, _, _ = la.smallest_eigenpair(pattern, q, mass)
+        return jnp.sum(lam**2, axis=-1) * jnp.sqrt(mass.sum()) - target  # |lam_i|^2: gauge invariant
+
+    theta_true = jnp.array([0.3, -0.5])
+    target = residual(theta_true, 0.0)
+    # (tolerances above the eigensolver's noise: with the automatic warm start, evaluations
+    # depend on the history at the tol = 1e-10 level, and LM never accepts a step below it)
+    solver = optx.LevenbergMarquardt(
+        rtol=1e-6, atol=1e-8, linear_solver=lx.Normal(lx.CG(rtol=1e-10, atol=1e-12, max_steps=200))
+    )
+    la.reset_counters()
+    sol = optx.least_squares(residual, solver, jnp.zeros(2), args=target, max_steps=50)
+    np.testing.assert_allclose(sol.value, theta_true, atol=1e-6)
+    assert la.counters()["adjoint_iterations"] > 0  # the tangent maps ran (matrix-free)
+
+
+# --- eigensolver performance features ----------------------------------------------------------
+
+
+def test_lanczos_warm_start_stale_factor_and_result_cache():
+    pattern, qv, edges = quaternion_matrix(80, seed=22, connection=True, shift=0.05)
+    rng = np.random.default_rng(22)
+    mass = rng.random(80) + 0.5
+    la.reset_counters()
+    lam0, g0, info0 = la.smallest_eigenpair(pattern, qv, mass)
+    c = la.counters()
+    assert c["warm_starts"] == 0 and c["factorizations"] == 1
+    # an identical call is answered from the result cache
+    lam1, g1, info1 = la.smallest_eigenpair(pattern, qv, mass)
+    c = la.counters()
+    assert c["eigen_cache_hits"] == 1 and c["factorizations"] == 1 and c["solves"] == int(info0.n_solves)
+    assert np.array_equal(lam1, lam0) and float(g1) == float(g0)
+    # nearby values: warm start from the last eigenvector, preconditioned by the cached factor
+    d = hermitian_direction(pattern, len(edges), rng)
+    q2 = qv + 2e-4 * np.linalg.norm(qv) / np.linalg.norm(d) * d
+    la.reset_counters()
+    lam2, g2, info2 = la.smallest_eigenpair(pattern, q2, mass)
+    c = la.counters()
+    assert c["warm_starts"] == 1 and c["factorizations"] == 0
+    assert int(info2.iterations) < int(info0.iterations) and float(info2.residual) <= 1e-10
+    ev = dense_eig(pattern, q2, mass)[0]
+    assert abs(float(g2) - ev[0]) <= 1e-9 * ev[0]
+    # its gradient reuses the factor the forward pass used
+    loss = _invariant_loss(edges, rng)
+    f = lambda q: loss(*la.smallest_eigenpair(pattern, q, mass)[:2])  # noqa: E731
+    la.reset_counters()
+    grad = jax.jit(jax.grad(f))
+    g_warm = grad(q2)
+    assert la.counters()["factorizations"] == 0
+    la.clear_cache()
+    g_cold = grad(q2)
+    np.testing.assert_allclose(g_warm, g_cold, rtol=1e-6, atol=1e-9)
+    # far values: a cold start
+    la.reset_counters()
+    la.smallest_eigenpair(pattern, 1.1 * q2, mass)
+    assert la.counters()["warm_starts"] == 0 and la.counters()["factorizations"] == 1
+
+
+def test_set_blas_threads():
+    la.set_blas_threads(None)
+    pattern, qv, _ = quaternion_matrix(20, seed=23, connection=True)
+    _, g, _ = la.smallest_eigenpair(pattern, qv, np.ones(20))
+    la.set_blas_threads(1)
+    la.clear_cache()
+    _, g1, _ = la.smallest_eigenpair(pattern, qv, np.ones(20))
+    np.testing.assert_allclose(g1, g, rtol=1e-12)
+    with pytest.raises(ValueError):
+        la.set_blas_threads(0)

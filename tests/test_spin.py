@@ -423,13 +423,8 @@ def test_spot_diagnostics():
     assert d["poisson_residual"] < 0.007
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "qsa_jax.linalg LOBPCG (reported): the residual it tests is computed from the "
-    "recurrence-updated E·y, not from E applied to the returned vector, and the two drift apart "
-    "by ~3e-11. Here it reports 6.5e-13 while the returned pair's true residual is 3.1e-11; on "
-    "the compiled path the same solve instead diverges (1.9e-12 at iteration 13, 2e-6 at 20) "
-    "and raises ConvergenceError"))
 def test_tight_tolerance_converges_on_spot():
+    """tol=1e-12: the reported residual is the true one of the returned pair (recomputed densely)."""
     V, F, mesh = _spot()
     rho = smooth_field(V, seed=7) + 1e-4 * smooth_field(V, seed=100)
     out, _ = _staged(mesh, rho, tol=1e-12)

@@ -1,8 +1,16 @@
 """Sparse linear algebra of qsa_jax: differentiable solves and eigenpairs.
 
 Host back ends (CHOLMOD via cvxopt or scikit-sparse, SuperLU) run inside
-``jax.pure_callback`` with a cached factorization and a ``custom_vjp``; the
-pure-JAX back end (``backend="jax"``) is matrix-free PCG/LOBPCG for GPUs.
+``jax.pure_callback`` with a cached factorization; the pure-JAX back end
+(``backend="jax"``) is matrix-free PCG/LOBPCG for GPUs.
+
+Derivatives are ``jax.custom_jvp`` rules whose tangent maps apply the (symmetric)
+inverse operators through a self-transposing, batchable primitive
+(:mod:`qsa_jax.linalg._linear`): forward mode (``jax.jvp``, ``jax.linearize``),
+reverse mode (``jax.grad``, as the transposed JVP, one backward solve per forward
+solve), ``jax.linear_transpose`` of a linearisation (matrix-free Gauss-Newton /
+Levenberg-Marquardt with ``lineax.Normal(lineax.CG(...))``), and ``jax.vmap`` /
+``jacfwd`` / ``jacrev`` of all of them.
 
 Conventions: quaternions are (..., 4) arrays (w, x, y, z) with the Hamilton
 product; every operator is the Hermitian part of the assembled matrix, so
@@ -18,6 +26,7 @@ from ._backends import (
     available_backends,
     get_backend,
 )
+from ._blas import set_blas_threads
 from ._cache import clear_cache, counters, reset_counters, set_cache_size
 from ._eigen import EigenInfo, smallest_eigenpair
 from ._errors import ConvergenceError, ConvergenceWarning, FactorizationError
@@ -47,6 +56,7 @@ __all__ = [
     "quaternion_solve",
     "quaternion_to_complex",
     "reset_counters",
+    "set_blas_threads",
     "set_cache_size",
     "smallest_eigenpair",
     "solve",

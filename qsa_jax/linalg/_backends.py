@@ -34,6 +34,7 @@ from typing import Any, ClassVar
 import numpy as np
 import scipy.sparse.linalg as spla
 
+from ._blas import released
 from ._cache import COUNTERS
 from ._errors import FactorizationError
 
@@ -214,7 +215,7 @@ class CholmodCvxopt(AbstractBackend):
             raise ValueError("matrix dtype does not match the analysed structure")
         state.skeleton.V = cmatrix(data.astype(np.complex128 if is_complex else np.float64))
         handle = state.free.pop() if state.free else self._symbolic(state)
-        with self._cholmod() as cholmod:
+        with self._cholmod() as cholmod, released():  # BLAS-3: the process's own threads
             try:
                 cholmod.numeric(state.skeleton, handle)
             except ArithmeticError as e:

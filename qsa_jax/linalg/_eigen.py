@@ -1,4 +1,4 @@
-"""Smallest eigenpair of a quaternionic Hermitian pencil, with an implicit VJP.
+"""Smallest eigenpair of a quaternionic Hermitian pencil, with implicit derivatives.
 
 Problem
 -------
@@ -8,35 +8,82 @@ components.  Eigenspaces are quaternionic lines ``{lam q}`` (real multiplicity
 4, complex multiplicity 2).  ``lam`` is normalised to ``sum_i m_i |lam_i|^2 = 1``
 and its gauge fixed so that ``sum_i m_i lam_i`` is a positive real (when nonzero).
 
-Forward: ``E + tau M`` is factored once (``tau = 1e-8 mean(diag E) / mean(m)``
-unless ``shift`` is given; it only makes a singular E factorable and does not
-change the result) and used as the preconditioner of block LOBPCG in complex
-form (one vector suffices: complex-form eigenvalues are double, and any
-vector of the eigenspace is the answer), all in ONE host callback.  Residual (dimensionless)::
+Forward
+-------
+``E + tau M`` is factored (``tau = 1e-8 mean(diag E) / mean(m)`` unless ``shift``
+is given; it only makes a singular E factorable and does not change the result)
+and used, in complex form (one vector suffices: complex-form eigenvalues are
+double, and any vector of the eigenspace is the answer), all in ONE host
+callback, by
+
+* ``method="lanczos"`` (default on the host back ends): shift-invert Lanczos with
+  full reorthogonalisation and Rayleigh-Ritz on E, one solve per iteration
+  (:func:`qsa_jax.linalg._iterative.lanczos`);
+* ``method="lobpcg"`` (default of the ``"jax"`` back end, and for ``block_size > 1``):
+  block LOBPCG with the factor as preconditioner;
+* ``method="inverse"``: inverse iteration (baseline).
+
+Residual (dimensionless)::
 
     res = ||E lam - gamma M lam||_{M^-1} / (||lam||_M max(|gamma|, 1 / sum(m)))
 
-Backward (real form, F = E - gamma M, U = span{lam, lam i, lam j, lam k}): for a
-loss ``L(lam, gamma)`` invariant under ``lam -> lam q`` (|q| = 1) with
-cotangents ``g``, ``gamma_bar``, solve ``F w = (I - M U U^T) g`` with ``U^T M w = 0``
-by projected PCG preconditioned by the forward factor.  Then::
+Host-side memory (host back ends; :func:`clear_cache` forgets it): an identical
+call (same problem, values, mass, x0) returns the stored result without
+iterating.  With ``"lanczos"`` and ``warm_start=True`` (default), a call on the
+same pattern, back end and mass as the previous converged one starts from its
+eigenvector if that vector's Rayleigh quotient for the new values lies within
+``WARM_START_GAP_FRACTION = 0.1`` of the previous gap estimate (second Ritz value
+minus the first) from the previous eigenvalue, i.e. far from a change of place
+of the two smallest eigenvalues, where a warm start would follow the wrong
+branch; and if the values are moreover within ``WARM_START_MAX_CHANGE = 1e-2``
+(relative Frobenius distance) of those of a cached factor, that factor
+preconditions the iteration instead of a new factorization, for as long as
+convergence keeps pace (:class:`_Precond`).  All this only changes how the
+tolerance is reached, so results are deterministic up to the tolerance; but
+nearby evaluations then differ by history-dependent amounts at the ``tol`` level
+(not a smooth function of the values), which can stall an optimiser that
+resolves loss changes at that level: ``warm_start=False`` makes the results
+independent of the call history.
 
-    E_bar = -w lam^T + gamma_bar lam lam^T
+Derivatives (real form, F = E - gamma M, U = [lam, lam i, lam j, lam k], U^T M U = I)
+---------------------------------------------------------------------------------
+``jax.custom_jvp``.  Differentiating ``F lam = 0`` and ``lam^T M lam = 1``::
+
+    r       = (dE - gamma dM) lam           (pure-JAX sparse matvec of the tangents)
+    dgamma  = lam^T r
+    dlam    = -K r - (lam^T dM lam / 2) lam,     K = Q F^+ Q^T,  Q = I - U U^T M
+
+``w = K r`` solves ``Q^T F Q w = Q^T r`` with ``U^T M w = 0`` (projected PCG, the
+forward factor as preconditioner, to ``adjoint_tol`` relative to ``|r|``).  ``K`` is
+symmetric in the Euclidean inner product, so the same callback is its own
+transpose (:class:`_PseudoInverse`, through
+:func:`~qsa_jax.linalg._linear.apply_symmetric`): reverse mode is the transposed
+JVP and costs one projected PCG, and it reproduces the former VJP exactly::
+
+    E_bar = -w lam^T + gamma_bar lam lam^T,            w = K g
     m_bar_i = gamma <w_i, lam_i> - (<g, lam> / 2 + gamma_bar gamma) |lam_i|^2
 
 ``E_bar`` is symmetrised and contracted with each stored block ``L(q_rc)``
-(``d<u, q v>/dq = u conj(v)``)::
+(``d<u, q v>/dq = u conj(v)``, JAX's transpose of the tangent matvec)::
 
     q_bar_rc = -(w_r conj(lam_c) + lam_r conj(w_c)) / 2 + gamma_bar lam_r conj(lam_c)
 
-Only invariant losses (e.g. ``|lam_i|^2``, ``Re(conj(lam_a) lam_b)``,
-``|conj(lam_a) e lam_b|``) have well-defined gradients: the components of ``g``
-along ``lam i, lam j, lam k`` are discarded, so a non-invariant loss (e.g.
+Gauge convention: ``dlam`` has no component along ``lam i, lam j, lam k`` (the
+M-orthogonal complement part of ``dlam`` is ``-K r``, the ``lam`` part fixes the
+norm).  This is *not* the derivative of the gauge-fixed output (which rotates
+within ``{lam q}``), so only invariant losses (e.g. ``|lam_i|^2``,
+``Re(conj(lam_a) lam_b)``, ``|conj(lam_a) e lam_b|``) have meaningful
+derivatives, and for them both conventions agree; a non-invariant loss (e.g.
 ``conj(lam_i) u lam_i``, which rotates with the gauge) gets no meaningful
-gradient.  A degenerate smallest quaternionic eigenvalue is not supported.
+derivative.  A degenerate smallest quaternionic eigenvalue is not supported.
+Second derivatives of ``gamma`` work (they need only first derivatives of
+``lam``); those of ``lam`` would need the derivative of ``K`` and raise
+``NotImplementedError``.  ``vmap`` works over the forward pass and all first
+derivatives (one host call per batch element).
 """
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
@@ -44,12 +91,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
 from ._backends import get_backend
-from ._cache import COUNTERS, LOCK
-from ._iterative import combine, inverse_iteration, lobpcg, pcg
+from ._blas import limited
+from ._cache import CACHE, COUNTERS, EIGEN, LOCK, value_digest
+from ._iterative import combine, hdot, inverse_iteration, lanczos, lobpcg, pcg
 from ._jaxutil import check_on_fail, device_check, host_call, host_fail, require_x64
+from ._linear import SymmetricOp, apply_symmetric
 from ._operators import coo_diagonal, coo_matvec
 from ._pattern import QuaternionPattern
 from ._quaternion import complex_to_quaternion, qconj, qmul, quaternion_to_complex, right_j
@@ -77,6 +127,7 @@ class _EigenProblem:
     use_x0: bool
     adjoint_tol: float
     adjoint_max_iter: int
+    warm_start: bool = True
 
 
 class _Ops(NamedTuple):
@@ -92,15 +143,135 @@ def _tau(problem, diag_e, mass, xp):
     return 1e-8 * xp.mean(diag_e) / xp.mean(mass)
 
 
-def _host_ops(problem: _EigenProblem, qvalues, mass) -> _Ops:
-    pattern = problem.pattern
+class _HostMatrix:
+    """E (complex form, Hermitian part) kept as its lower triangle ``L``: ``E x = L x + L^H x - D x``.
+
+    One CSC build serves the matvecs and (plus the shift on the diagonal) CHOLMOD.
+    """
+
+    def __init__(self, pattern, entries):
+        self.lower = pattern.complex_structure(True).csc(entries)
+        self._upper = self.lower.T  # CSR view of L^T, no copy
+        self._diag_pos = self.lower.indptr[:-1]  # the diagonal leads every column of a lower CSC
+        self.diag = self.lower.data[self._diag_pos].real.copy()
+
+    def matvec(self, x):
+        y = self.lower @ x
+        y += (self._upper @ x.conj()).conj()
+        y -= (self.diag if x.ndim == 1 else self.diag[:, None]) * x
+        return y
+
+    def shifted(self, diag):
+        """``L + diag(diag)`` as a new CSC matrix (what a lower-triangle back end factors)."""
+        data = self.lower.data.copy()
+        data[self._diag_pos] += diag
+        a = sp.csc_matrix((data, self.lower.indices, self.lower.indptr), shape=self.lower.shape)
+        a.has_sorted_indices = True
+        return a
+
+
+_MATRICES: OrderedDict = OrderedDict()  # (pattern digest, value digest) -> _HostMatrix, LRU of 2
+
+
+def _host_matrix(pattern, entries, ekey) -> _HostMatrix:
+    key = (pattern.digest, ekey)
+    with LOCK:
+        e = _MATRICES.get(key)
+        if e is None:
+            e = _HostMatrix(pattern, entries())
+            _MATRICES[key] = e
+            while len(_MATRICES) > 2:
+                _MATRICES.popitem(last=False)
+        _MATRICES.move_to_end(key)
+        return e
+
+
+class _Precond:
+    """``(E + tau M)^-1`` by a CHOLMOD factor, factored on first use.
+
+    ``stale``: a factor of nearby values (the previous call's) used instead while
+    convergence keeps pace: :meth:`monitor` (called by the Lanczos loop with every
+    residual) switches to the factor of the actual values as soon as three
+    iterations reduce the residual by less than ``sqrt(rate)`` each on average
+    (half the previous call's convergence rate in digits), ``rate`` being the
+    previous call's mean reduction per iteration.
+    """
+
+    def __init__(self, fresh, stale=None, rate=0.25):
+        self._fresh, self.factor, self.stale = fresh, stale, stale is not None
+        self.threshold = float(np.clip(np.sqrt(rate), 0.1, 0.9))
+        self.history = []
+
+    def use_stale(self, factor, rate) -> None:
+        """Precondition with ``factor`` (of nearby values) until convergence slows down."""
+        self.factor, self.stale = factor, True
+        self.threshold = float(np.clip(np.sqrt(rate), 0.1, 0.9))
+
+    def __call__(self, b):
+        if self.factor is None:
+            self.factor = self._fresh()
+        return self.factor.solve(b)
+
+    def refresh(self) -> bool:
+        if not self.stale:
+            return False
+        self.factor, self.stale = self._fresh(), False
+        return True
+
+    def monitor(self, res):
+        self.history.append(float(res))
+        h = self.history
+        if self.stale and len(h) >= 4 and h[-1] > self.threshold**3 * h[-4]:
+            self.refresh()
+
+    @property
+    def rate(self):
+        """Mean residual reduction per iteration so far (None before two residuals)."""
+        h = self.history
+        if len(h) < 2 or not h[0] > 0 or not h[-1] > 0:
+            return None
+        return float((h[-1] / h[0]) ** (1.0 / (len(h) - 1)))
+
+
+def _host_ops(problem: _EigenProblem, qvalues, mass, ekey: str | None = None):
+    """Host operators; returns ``(ops, factor_key)``.
+
+    The preconditioner is the cached factor of these values, else the factor that a
+    forward pass used for them (alias), else factored on first use.
+    """
+    pattern, backend = problem.pattern, problem.backend
     if not np.all(mass > 0):
         raise ValueError("smallest_eigenpair: the mass vector must be positive")
-    e = pattern.complex_structure(False).csc(pattern.complex_entries(qvalues))
+    ekey = value_digest(qvalues) if ekey is None else ekey
+    memo = []
+
+    def entries():  # complex-form entries, built at most once (only on cache misses)
+        if not memo:
+            memo.append(pattern.complex_entries(qvalues))
+        return memo[0]
+
+    e = _host_matrix(pattern, entries, ekey)
     mvec = np.repeat(mass, 2)
-    tau = _tau(problem, e.diagonal().real, mass, np)
-    fac = host_factor(problem.backend, pattern, qvalues, diag=tau * mvec)
-    return _Ops(lambda x: e @ x, mvec, fac.solve, 1.0 / mass.sum())
+    tau = _tau(problem, e.diag, mass, np)
+    diag = tau * mvec
+    fkey = ekey + value_digest(diag)
+    assemble = (lambda: e.shifted(diag)) if backend.triangle == "lower" else None
+
+    def fresh():
+        return host_factor(backend, pattern, qvalues, diag=diag, key=fkey, entries=entries, assemble=assemble)
+
+    precond = _Precond(fresh)
+    structure = _factor_structure(problem)
+    precond.factor = CACHE.lookup(backend, structure, fkey)
+    if precond.factor is None:
+        alias = EIGEN.alias((pattern.digest, backend, fkey))
+        if alias is not None:
+            precond.factor = CACHE.lookup(backend, structure, alias)
+    return _Ops(e.matvec, mvec, precond, 1.0 / mass.sum()), fkey
+
+
+def _factor_structure(problem):
+    return problem.pattern.complex_structure(problem.backend.triangle == "lower")
 
 
 def _device_ops(problem: _EigenProblem, qvalues, mass) -> tuple[_Ops, object]:
@@ -128,10 +299,12 @@ def _initial_block(problem: _EigenProblem, x0, xp):
     return y0
 
 
-def _run(problem: _EigenProblem, ops: _Ops, x0, xp):
-    method = lobpcg if problem.method == "lobpcg" else inverse_iteration
-    res = method(
-        ops.matvec, ops.mvec, ops.precond, _initial_block(problem, x0, xp),
+_METHODS = {"lobpcg": lobpcg, "inverse": inverse_iteration, "lanczos": lanczos}
+
+
+def _run(problem: _EigenProblem, ops: _Ops, y0, xp, full: bool = False):
+    res = _METHODS[problem.method](
+        ops.matvec, ops.mvec, ops.precond, y0,
         tol=problem.tol, max_iter=problem.max_iter, floor=ops.floor, xp=xp,
     )
     lam = complex_to_quaternion(res.vector)
@@ -142,6 +315,8 @@ def _run(problem: _EigenProblem, ops: _Ops, x0, xp):
     q = xp.where(snorm > 1e-8 * xp.sqrt(mass.sum()), qconj(s) / xp.maximum(snorm, 1e-300), xp.asarray([1.0, 0, 0, 0]))
     lam = qmul(lam, q)
     info = xp.stack([xp.asarray(res.iterations, float), xp.asarray(res.residual, float), xp.asarray(res.n_solves, float)])
+    if full:
+        return lam, xp.real(res.value), info, res.converged, res
     return lam, xp.real(res.value), info, res.converged
 
 
@@ -162,33 +337,113 @@ def _adjoint_message(problem: _EigenProblem):
     )
 
 
+# Automatic warm start (method "lanczos", no x0, warm_start=True): from the previous converged
+# eigenvector of the same pattern, back end and mass, if its Rayleigh quotient for the new values
+# moved from the previous eigenvalue by at most WARM_START_GAP_FRACTION of the previous gap
+# estimate (second Ritz value minus the first): far from the point where the smallest eigenvalue
+# could change places with the next one (a warm start would follow the old branch), and a cold
+# start otherwise.  If moreover the values are within WARM_START_MAX_CHANGE (relative Frobenius
+# distance) of those of a cached factor, that factor preconditions the iteration instead of a new
+# factorization, until convergence slows down (_Precond).
+WARM_START_GAP_FRACTION = 0.1
+WARM_START_MAX_CHANGE = 1e-2
+
+
+def _close(q, q_old) -> bool:
+    return np.linalg.norm(q - q_old) <= WARM_START_MAX_CHANGE * np.linalg.norm(q_old)
+
+
+def _warm_start(problem, ops, qvalues, last):
+    """Start vector from ``last`` (and a stale preconditioner), or None for a cold start."""
+    if last is None or not last["gap"] > 0:
+        return None
+    x = last["vector"]
+    mx = ops.mvec * x
+    theta0 = np.real(np.vdot(x, ops.matvec(x))) / np.real(np.vdot(x, mx))
+    if not abs(theta0 - last["gamma"]) <= WARM_START_GAP_FRACTION * last["gap"]:
+        return None
+    COUNTERS.warm_starts += 1
+    if ops.precond.factor is None and _close(qvalues, last["q_factor"]):
+        stale = CACHE.lookup(problem.backend, _factor_structure(problem), last["fkey"])
+        if stale is not None:
+            ops.precond.use_stale(stale, last["rate"])
+    return x[:, None]
+
+
 def _host_forward(problem, qvalues, mass, x0):
-    with LOCK:
-        lam, gamma, info, ok = _run(problem, _host_ops(problem, qvalues, mass), x0, np)
+    with LOCK, limited():
+        ekey = value_digest(qvalues)
+        rkey = (problem, ekey, value_digest(mass), value_digest(x0) if problem.use_x0 else None)
+        hit = EIGEN.result(rkey)
+        if hit is not None:  # identical call: the same answer without iterating
+            COUNTERS.eigen_cache_hits += 1
+            return tuple(np.copy(h) for h in hit)
+        wkey = (problem.pattern.digest, problem.backend)
+        auto = problem.method == "lanczos" and problem.warm_start and not problem.use_x0
+        last = EIGEN.last(wkey) if auto else None
+        if last is not None and not np.array_equal(last["mass"], mass):
+            last = None
+        ops, fkey = _host_ops(problem, qvalues, mass, ekey)
+        y0 = _warm_start(problem, ops, qvalues, last)
+        warm = y0 is not None
+        if not warm:
+            y0 = _initial_block(problem, x0, np)
+        lam, gamma, info, ok, res = _run(problem, ops, y0, np, full=True)
+        precond = ops.precond
+        if precond.stale:  # converged with the old factor: the backward pass will use it too
+            EIGEN.alias((problem.pattern.digest, problem.backend, fkey), last["fkey"])
+        if ok:
+            EIGEN.store_result(rkey, (lam, np.float64(gamma), info))
+            if problem.method == "lanczos":
+                own = precond.factor is not None and not precond.stale
+                gap = np.nan if res.second is None else float(res.second - res.value)
+                if warm:  # a short run's second Ritz value is a loose (upper) estimate
+                    gap = np.nanmin([gap, last["gap"]])
+                EIGEN.store_last(wkey, {
+                    "q": np.array(qvalues), "mass": np.array(mass), "vector": quaternion_to_complex(lam),
+                    "gamma": float(gamma), "gap": gap,
+                    "fkey": fkey if own or last is None else last["fkey"],
+                    "q_factor": np.array(qvalues) if own or last is None else last["q_factor"],
+                    "rate": precond.rate or (last["rate"] if last is not None else 0.25),
+                })
     if not ok:
         host_fail(_fail_message(problem)(info[1]), problem.on_fail)
-    return lam, np.float64(gamma), info
+    return np.copy(lam), np.float64(gamma), np.copy(info)
 
 
 def _adjoint(problem, ops: _Ops, lam, gamma, gbar, precond, xp):
-    """Solve ``(E - gamma M) w = Q^T g``, ``w`` M-orthogonal to the eigenspace (complex form)."""
+    """``w = K g``: solve ``Q^T (E - gamma M) Q w = Q^T g`` with ``U^T M w = 0`` (complex form).
+
+    The operator is projected on both sides, so that it is exactly symmetric with null
+    space exactly ``U`` even though ``lam`` is an eigenvector only to the forward
+    tolerance: with the bare ``E - gamma M`` the residual stalls at the level of the
+    eigen-residual (its component along ``M U`` cannot be reduced).
+    """
     mvec = ops.mvec[:, None]
     v = quaternion_to_complex(lam)[:, None]
     u = xp.concatenate([v, right_j(v)], axis=1)  # complex basis of {lam q}, M-orthonormal
-    proj_t = lambda x: x - mvec * combine(u, u.conj().T @ x, xp)  # noqa: E731 - I - M U U^H
-    proj = lambda x: x - combine(u, u.conj().T @ (mvec * x), xp)  # noqa: E731 - I - U U^H M
-    op = lambda x: ops.matvec(x) - gamma * (mvec * x)  # noqa: E731
-    rhs = proj_t(quaternion_to_complex(gbar)[:, None])
+    proj_t = lambda x: x - mvec * combine(u, hdot(u, x, xp), xp)  # noqa: E731 - I - M U U^H
+    proj = lambda x: x - combine(u, hdot(u, mvec * x, xp), xp)  # noqa: E731 - I - U U^H M
+
+    def op(x):
+        x = proj(x)
+        return proj_t(ops.matvec(x) - gamma * (mvec * x))
+    g = quaternion_to_complex(gbar)[:, None]
+    rhs = proj_t(g)
+    # Relative to |g|: when g lies (nearly) in M U, Q^T g is roundoff and w = 0 is the answer.
+    gnorm = xp.sqrt(xp.real(xp.sum(g.conj() * g, axis=0)))
     res = pcg(
         op, rhs, lambda r: proj(precond(proj_t(r))),
-        rtol=problem.adjoint_tol, max_iter=problem.adjoint_max_iter, xp=xp,
+        rtol=problem.adjoint_tol, max_iter=problem.adjoint_max_iter, xp=xp, bnorm=gnorm,
     )
     return complex_to_quaternion(proj(res.x)[:, 0]), res
 
 
 def _host_adjoint(problem, qvalues, mass, lam, gamma, gbar):
-    with LOCK:
-        ops = _host_ops(problem, qvalues, mass)  # factor: cache hit from the forward pass
+    if not mass.any():
+        return np.zeros(gbar.shape)  # placeholder linearisation (see _PseudoInverse)
+    with LOCK, limited():
+        ops, _ = _host_ops(problem, qvalues, mass)  # factor: cache hit from the forward pass
         w, res = _adjoint(problem, ops, lam, gamma, gbar, ops.precond, np)
         COUNTERS.adjoint_iterations += int(res.iterations)
     if not res.converged:
@@ -213,7 +468,7 @@ def _forward(problem: _EigenProblem, qvalues, mass, x0):
 
 @partial(jax.jit, static_argnums=0)  # jitted so that eager calls compile once per problem
 def _device_forward(problem, qvalues, mass, x0):
-    return _run(problem, _device_ops(problem, qvalues, mass)[0], x0, jnp)
+    return _run(problem, _device_ops(problem, qvalues, mass)[0], _initial_block(problem, x0, jnp), jnp)
 
 
 @partial(jax.jit, static_argnums=0)
@@ -231,28 +486,62 @@ def _solve_adjoint(problem: _EigenProblem, qvalues, mass, lam, gamma, gbar):
     return device_check(w, ok, residual, _adjoint_message(problem), problem.on_fail)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
+@dataclass(frozen=True)
+class _PseudoInverse(SymmetricOp):
+    """``t -> K t``, ``K = Q (E - gamma M)^+ Q^T`` with ``Q = I - U U^T M`` (real form).
+
+    ``w = K t`` solves ``(E - gamma M) w = Q^T t`` with ``U^T M w = 0`` (projected PCG, the
+    forward factor as preconditioner).  ``K`` is symmetric in the Euclidean inner product
+    (``Q F^+ Q^T`` with ``F`` symmetric), so it is its own transpose: the same callback
+    serves the JVP and the VJP.  Residuals: ``(qvalues, mass, lam, gamma)``.  An all-zero
+    ``mass`` (a zero-filled placeholder linearisation, as optimistix's Gauss-Newton
+    family builds and evaluates) maps every tangent to zero instead of raising.
+    """
+
+    problem: _EigenProblem
+    name = "smallest_eigenpair"
+
+    def apply(self, res, t):
+        if self.problem.backend.on_host:
+            return _solve_adjoint(self.problem, *res, t)
+        return jax.lax.cond(jnp.any(res[1] != 0), lambda: _solve_adjoint(self.problem, *res, t), lambda: jnp.zeros_like(t))
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _eigenpair(problem, qvalues, mass, x0):
     return _forward(problem, qvalues, mass, x0)
 
 
-def _eigenpair_fwd(problem, qvalues, mass, x0):
-    lam, gamma, info = _forward(problem, qvalues, mass, x0)
-    return (lam, gamma, info), (qvalues, mass, x0, lam, gamma)
-
-
-def _eigenpair_bwd(problem, res, cts):
-    qvalues, mass, x0, lam, gamma = res
-    gbar, gammabar, _ = cts
-    w = _solve_adjoint(problem, qvalues, mass, lam, gamma, gbar)
-    r, c = problem.pattern.rows, problem.pattern.cols
-    qbar = -0.5 * (qmul(w[r], qconj(lam[c])) + qmul(lam[r], qconj(w[c]))) + gammabar * qmul(lam[r], qconj(lam[c]))
+def _eigenpair_jvp(problem, primals, tangents):
+    qvalues, mass, x0 = primals
+    dq, dm, _ = tangents
+    lam, gamma, info = _eigenpair(problem, qvalues, mass, x0)
+    if _is_zero(dq) and _is_zero(dm):
+        return (lam, gamma, info), (jnp.zeros_like(lam), jnp.zeros_like(gamma), jnp.zeros_like(info))
+    # r = (dE - gamma dM) lam; dE lam is the Hermitian-part matvec of the tangent blocks.
+    r = jnp.zeros_like(lam)
+    if not _is_zero(dq):
+        pat = problem.pattern
+        rows, cols, v = pat.rows, pat.cols, pat.n_blocks
+        r = 0.5 * (
+            jax.ops.segment_sum(qmul(dq, lam[cols]), rows, v) + jax.ops.segment_sum(qmul(qconj(dq), lam[rows]), cols, v)
+        )
     lam2 = jnp.sum(lam**2, axis=-1)
-    mbar = gamma * jnp.sum(w * lam, axis=-1) - (0.5 * jnp.sum(gbar * lam) + gammabar * gamma) * lam2
-    return qbar, mbar, jnp.zeros_like(x0)
+    dnorm = 0.0
+    if not _is_zero(dm):
+        r = r - gamma * dm[:, None] * lam
+        dnorm = 0.5 * jnp.sum(dm * lam2)  # lam^T dM lam / 2
+    dgamma = jnp.sum(lam * r)
+    w = apply_symmetric(_PseudoInverse(problem), (qvalues, mass, lam, gamma), r)
+    dlam = -w - dnorm * lam  # no component along lam i, lam j, lam k (gauge convention)
+    return (lam, gamma, info), (dlam, dgamma, jnp.zeros_like(info))
 
 
-_eigenpair.defvjp(_eigenpair_fwd, _eigenpair_bwd)
+_eigenpair.defjvp(_eigenpair_jvp, symbolic_zeros=True)
 
 
 def smallest_eigenpair(
@@ -264,18 +553,21 @@ def smallest_eigenpair(
     max_iter: int | None = None,
     backend=None,
     block_size: int = 1,
-    method: str = "lobpcg",
+    method: str = "auto",
     shift: float | None = None,
     x0: Float[Array, "V 4"] | None = None,
     on_fail: str = "raise",
     adjoint_tol: float = 1e-10,
     adjoint_max_iter: int = 500,
+    warm_start: bool = True,
 ) -> tuple[Float[Array, "V 4"], Float[Array, ""], EigenInfo]:
     """Smallest eigenpair of ``E lam = gamma M lam`` (quaternionic Hermitian PSD E).
 
-    Differentiable (implicit VJP) in ``qvalues`` and ``mass`` for losses
-    invariant under ``lam -> lam q``, |q| = 1 (see the module docstring for the
-    derivation, the shift and the residual).
+    Differentiable (implicit ``custom_jvp``: forward and reverse mode,
+    ``jax.linearize`` + ``jax.linear_transpose``, ``vmap``) in ``qvalues`` and
+    ``mass`` for losses invariant under ``lam -> lam q``, |q| = 1 (see the module
+    docstring for the derivation, the gauge convention, the shift, the residual
+    and the warm start).
 
     Parameters
     ----------
@@ -287,14 +579,21 @@ def smallest_eigenpair(
     tol : float
         Relative residual to reach (definition in the module docstring).
     max_iter : int, optional
-        Iteration limit (default 200 for LOBPCG, 2000 for inverse iteration).
+        Iteration limit (default 200, 2000 for inverse iteration).  One iteration
+        is one solve with the factor for every method at ``block_size=1``.
     backend : see :func:`get_backend`; ``"jax"`` runs LOBPCG on the device with inner PCG.
     block_size : int
         Complex vectors in the LOBPCG block (each iteration costs ``block_size``
-        solves).  1 is best in solves on mesh operators; more helps only when
-        the gap is tiny.
-    method : {"lobpcg", "inverse"}
-        ``"inverse"`` is plain inverse iteration, kept as a baseline.
+        solves).  1 is best in solves on mesh operators (CHOLMOD's multi-column
+        solves cost as much as that many single ones); more helps only when the
+        gap is tiny.
+    method : {"auto", "lanczos", "lobpcg", "inverse"}
+        ``"auto"`` (default): ``"lanczos"`` on the host back ends with
+        ``block_size=1``, else ``"lobpcg"``.  ``"lanczos"`` (host only) is
+        shift-invert Lanczos with full reorthogonalisation and Rayleigh-Ritz on
+        E (:func:`qsa_jax.linalg._iterative.lanczos`): 10-20 % fewer solves than
+        LOBPCG and little work besides, warm-started automatically (module
+        docstring).  ``"inverse"`` is plain inverse iteration, kept as a baseline.
     shift : float, optional
         ``tau`` in the factored ``E + tau M``; default ``1e-8 mean(diag E) / mean(m)``.
     x0 : (V, 4), optional
@@ -304,6 +603,14 @@ def smallest_eigenpair(
         or warns with :class:`ConvergenceWarning` and returns the last iterate.
     adjoint_tol, adjoint_max_iter :
         Projected PCG of the backward pass (relative residual, iterations).
+    warm_start : bool
+        ``"lanczos"`` only: start from the previous call's eigenvector (same
+        pattern, back end and mass) when the eigenvalue moved little compared
+        with the gap, and precondition with the previous factor when the values
+        are close (module docstring).  The result then depends on the history
+        within the tolerance: nearby evaluations are not a smooth function of
+        the values at the ``tol`` level.  Pass False for history-independent
+        results (e.g. an optimiser resolving loss changes at that level).
 
     Returns
     -------
@@ -329,20 +636,25 @@ def smallest_eigenpair(
     require_x64()
     if not isinstance(pattern, QuaternionPattern):
         raise TypeError(f"smallest_eigenpair needs a QuaternionPattern, got {type(pattern).__name__}")
-    if method not in ("lobpcg", "inverse"):
-        raise ValueError(f"method must be 'lobpcg' or 'inverse', got {method!r}")
+    if method not in ("auto", "lanczos", "lobpcg", "inverse"):
+        raise ValueError(f"method must be 'auto', 'lanczos', 'lobpcg' or 'inverse', got {method!r}")
     v = pattern.n_blocks
     if not 1 <= block_size <= max(1, v // 3):
         raise ValueError(f"block_size must be between 1 and V/3 = {v // 3}, got {block_size}")
+    backend = get_backend(backend)
+    if method == "auto":
+        method = "lanczos" if backend.on_host and block_size == 1 else "lobpcg"
+    if method == "lanczos" and (not backend.on_host or block_size != 1):
+        raise ValueError("method='lanczos' needs a host back end and block_size=1; use 'lobpcg'")
     qvalues = jnp.asarray(qvalues, jnp.float64)
     mass = jnp.asarray(mass, jnp.float64)
     if qvalues.shape != (pattern.nnz, 4) or mass.shape != (v,):
         raise ValueError(f"expected qvalues {(pattern.nnz, 4)} and mass {(v,)}, got {qvalues.shape}, {mass.shape}")
     problem = _EigenProblem(
         pattern=pattern,
-        backend=get_backend(backend),
+        backend=backend,
         tol=float(tol),
-        max_iter=int(max_iter if max_iter is not None else (200 if method == "lobpcg" else 2000)),
+        max_iter=int(max_iter if max_iter is not None else (2000 if method == "inverse" else 200)),
         block_size=int(block_size),
         method=method,
         shift=None if shift is None else float(shift),
@@ -350,6 +662,7 @@ def smallest_eigenpair(
         use_x0=x0 is not None,
         adjoint_tol=float(adjoint_tol),
         adjoint_max_iter=int(adjoint_max_iter),
+        warm_start=bool(warm_start),
     )
     x0 = jnp.zeros((v, 4)) if x0 is None else jax.lax.stop_gradient(jnp.asarray(x0, jnp.float64))
     lam, gamma, info = _eigenpair(problem, qvalues, mass, x0)

@@ -31,10 +31,17 @@ def _dot(a, b, xp):
 def combine(s, c, xp):
     """``S @ C`` for a tall-skinny ``S`` and a tiny ``C``.
 
-    Threaded OpenBLAS is pathologically slow on this shape (25 ms instead of
-    0.5 ms for 80000x3 @ 3x1 on 2 busy cores); numpy's einsum loop is not.
+    Threaded OpenBLAS is pathologically slow on this shape (12-25 ms instead of
+    0.5 ms for 80000x3 @ 3x1 on 2 busy cores): the host callbacks run with
+    OpenBLAS single-threaded (:mod:`qsa_jax.linalg._blas`), where BLAS is 10x
+    faster than numpy's einsum loop.
     """
-    return np.einsum("ij,jk->ik", s, c) if xp is np else s @ c
+    return s @ c
+
+
+def hdot(a, b, xp):
+    """``A^H B`` without a conjugated copy of the tall ``A`` (numpy: BLAS on transposed views)."""
+    return (a.T @ b.conj()).conj() if xp is np else a.conj().T @ b
 
 
 def _safe_div(a, b, xp):
@@ -49,7 +56,7 @@ class PCGResult(NamedTuple):
     converged: object
 
 
-def pcg(matvec: Callable, b, precond: Callable, *, rtol: float, max_iter: int, xp) -> PCGResult:
+def pcg(matvec: Callable, b, precond: Callable, *, rtol: float, max_iter: int, xp, bnorm=None) -> PCGResult:
     """Preconditioned conjugate gradients, one independent CG per column.
 
     ``matvec`` must be Hermitian positive semidefinite and ``b`` in its range;
@@ -57,10 +64,14 @@ def pcg(matvec: Callable, b, precond: Callable, *, rtol: float, max_iter: int, x
     (``Q T Q^H``) keeps the iterates in the range of ``Q``, which is how known
     null spaces are deflated.  Stops when every column has
     ``||r|| <= rtol ||b||`` (recursive residual) or after ``max_iter`` steps.
+    ``bnorm`` (per column) replaces ``||b||`` as the reference, e.g. the norm of
+    an input that ``b`` is a projection of: a projection at roundoff level then
+    counts as zero instead of as a right-hand side to resolve.
     """
-    bnorm = xp.sqrt(_dot(b, b, xp))
+    b_norm = xp.sqrt(_dot(b, b, xp))
+    bnorm = b_norm if bnorm is None else bnorm
     z = precond(b)
-    state = (xp.zeros_like(b), b, z, _dot(b, z, xp), 0, bnorm)
+    state = (xp.zeros_like(b), b, z, _dot(b, z, xp), 0, b_norm)
 
     def cond(s):
         return xp.any(s[5] > rtol * bnorm) & (s[4] < max_iter)
@@ -89,6 +100,7 @@ class EigResult(NamedTuple):
     residual: object
     n_solves: object  # preconditioner applications (right-hand-side columns)
     converged: object
+    second: object = None  # lanczos: the second-lowest Ritz value (a gap estimate), else None
 
 
 def relative_residual(y, ey, theta, mvec, floor, xp):
@@ -119,15 +131,14 @@ def rayleigh_ritz(s, es, mvec, n_want: int, xp):
     -------
     theta : (n_want,), coeffs : (k, n_want) such that ``S @ coeffs`` are the Ritz vectors.
     """
-    sh = s.conj().T
-    g = sh @ (mvec[:, None] * s)
+    g = hdot(s, mvec[:, None] * s, xp)
     scale = _safe_div(1.0, xp.sqrt(xp.real(xp.diagonal(g))), xp)  # unit columns, done in the small space
     c1, _ = _m_orthonormalizer(g * scale[:, None] * scale[None, :], 1e-12, xp)
     c1 = scale[:, None] * c1
     q = combine(s, c1, xp)
-    c2, keep = _m_orthonormalizer(q.conj().T @ (mvec[:, None] * q), 0.5, xp)
+    c2, keep = _m_orthonormalizer(hdot(q, mvec[:, None] * q, xp), 0.5, xp)
     c = c1 @ c2
-    a = c.conj().T @ (sh @ es) @ c
+    a = c.conj().T @ hdot(s, es, xp) @ c
     a = 0.5 * (a + a.conj().T)
     big = 2.0 * xp.sqrt(xp.sum(xp.abs(a) ** 2)) + 1.0
     theta, v = xp.linalg.eigh(a + xp.diag(xp.where(keep, 0.0, big)))
@@ -172,8 +183,12 @@ def lobpcg(matvec: Callable, mvec, precond: Callable, y0, *, tol, max_iter: int,
         s = xp.concatenate([y, w, p], axis=1)
         es = xp.concatenate([ey, matvec(w), ep], axis=1)
         theta, c = rayleigh_ritz(s, es, mvec, m, xp)
-        y, ey = combine(s, c, xp), combine(es, c, xp)
-        p, ep = combine(s, c * xmask, xp), combine(es, c * xmask, xp)
+        y = combine(s, c, xp)
+        # E y explicitly (one matvec): the residual tested is the returned pair's own, not that
+        # of a recurrence-updated E y that drifts from it (by ~3e-11 on meshes).
+        ey = matvec(y)
+        cp = c * xmask  # P = the [W, P] part of the new Ritz vectors (no cancellation, unlike y - Y c_y)
+        p, ep = combine(s, cp, xp), combine(es, cp, xp)
         r, res = relative_residual(y, ey, theta, mvec, floor, xp)
         return y, ey, p, ep, theta, r, res[0], it + 1, ns + m
 
@@ -203,3 +218,91 @@ def inverse_iteration(matvec: Callable, mvec, precond: Callable, y0, *, tol, max
 
     y, theta, res, it = while_loop(cond, body, state, xp)
     return EigResult(y[:, 0], theta[0], it, res, it, res <= tol)
+
+
+def _mdot(v, x, mvec):
+    """``V^H M x`` for a Fortran-ordered ``V`` (BLAS on transposed views: no conjugated copy of V)."""
+    return (v.T @ (mvec * x).conj()).conj()
+
+
+def lanczos(matvec: Callable, mvec, precond: Callable, y0, *, tol, max_iter: int, floor, xp=np,
+            max_basis: int = 20, keep: int = 4) -> EigResult:
+    """Smallest eigenpair of a Hermitian pencil ``(E, M)``, host only (numpy).
+
+    A subspace method that accumulates the preconditioned residuals of the Ritz vector:
+    ``V`` is M-orthonormal (classical Gram-Schmidt, twice), ``E V`` is stored, and the
+    Ritz pair is the lowest of ``V^H E V``.  With ``precond = (E + tau M)^-1`` the
+    expansion ``precond(E y - theta M y) = y - (theta + tau) precond(M y)`` makes ``V`` the
+    Krylov space of ``(E + tau M)^-1 M``: this is Lanczos (shift-invert) with full
+    reorthogonalisation and Rayleigh-Ritz on ``E`` itself, one solve and one ``E`` product
+    per iteration, and it stays a convergent (Davidson) method for an inexact
+    ``precond``.  When the basis reaches ``max_basis`` vectors it restarts from the
+    ``keep`` lowest Ritz vectors (thick restart).  Converges when the Ritz pair's
+    :func:`relative_residual` is ``<= tol``; iterations = solves.
+
+    Parameters
+    ----------
+    matvec : E applied to (n,) vectors
+    mvec : (n,) positive diagonal of M
+    precond : approximate ``(E + tau M)^-1`` on (n,) vectors
+    y0 : (n, m) initial vectors (m >= 1, linearly independent)
+    """
+    del xp  # numpy only: the basis grows
+    n = y0.shape[0]
+    max_basis = int(min(max_basis, n))
+    keep = int(max(1, min(keep, max_basis - 1)))
+    v = np.zeros((n, max_basis), complex, order="F")
+    ev = np.zeros((n, max_basis), complex, order="F")
+    h = np.zeros((max_basis, max_basis), complex)
+    k = 0
+
+    def add(w):
+        """M-orthonormalise ``w`` against ``V[:, :k]`` and append it; False if it is (numerically) in the span."""
+        nonlocal k
+        w = np.asarray(w, complex).ravel()
+        norm0 = np.sqrt(np.real(np.vdot(w, mvec * w)))
+        if not norm0 > 0:
+            return False
+        for _ in range(2):
+            if k:
+                w = w - v[:, :k] @ _mdot(v[:, :k], w, mvec)
+        norm = np.sqrt(np.real(np.vdot(w, mvec * w)))
+        if not norm > 1e-10 * norm0:
+            return False
+        v[:, k] = w / norm
+        ev[:, k] = matvec(v[:, k])
+        hk = _mdot(v[:, : k + 1], ev[:, k], 1.0)
+        h[: k + 1, k] = hk
+        h[k, : k + 1] = hk.conj()
+        h[k, k] = hk[k].real
+        k += 1
+        return True
+
+    for j in range(y0.shape[1]):
+        add(y0[:, j])
+    monitor = getattr(precond, "monitor", None)  # sees every residual (e.g. to replace a stale preconditioner)
+    it = 0
+    while True:
+        theta, s = np.linalg.eigh(h[:k, :k])
+        y = v[:, :k] @ s[:, 0]
+        ey = ev[:, :k] @ s[:, 0]
+        r = ey - theta[0] * (mvec * y)
+        ynorm = np.sqrt(np.real(np.vdot(y, mvec * y)))
+        res = np.sqrt(np.real(np.vdot(r, r / mvec))) / (ynorm * max(abs(theta[0]), floor))
+        if monitor is not None:
+            monitor(res)
+        if res <= tol or it >= max_iter:
+            break
+        w = precond(r)
+        it += 1
+        if k == max_basis:  # thick restart from the lowest Ritz vectors
+            c = s[:, :keep]
+            v[:, :keep] = v[:, :k] @ c
+            ev[:, :keep] = ev[:, :k] @ c
+            h[:] = 0.0
+            h[np.arange(keep), np.arange(keep)] = theta[:keep]
+            k = keep
+        if not add(w):
+            break  # the residual direction is already in the basis: no further progress possible
+    second = theta[1] if len(theta) > 1 else None
+    return EigResult(y / ynorm, theta[0], it, res, it, res <= tol, second)

@@ -31,7 +31,17 @@ def host_call(fn, result_shape_dtypes, *args, vmap_method: str):
     if not is_traced(*args):
         out = fn(*(np.asarray(a) for a in args))
         return jax.tree_util.tree_map(lambda o, s: jnp.asarray(o, s.dtype), out, result_shape_dtypes)
-    return jax.pure_callback(fn, result_shape_dtypes, *args, vmap_method=vmap_method)
+    return jax.pure_callback(_on_numpy(fn), result_shape_dtypes, *args, vmap_method=vmap_method)
+
+
+def _on_numpy(fn):
+    """``fn`` on numpy arrays: callbacks may receive ``jax.Array`` s, and numpy code fed
+    with them silently dispatches every operation to JAX (compiling inside the callback)."""
+
+    def call(*args):
+        return fn(*(np.asarray(a) for a in args))
+
+    return call
 
 
 def host_fail(message: str, on_fail: str, exc=ConvergenceError) -> None:

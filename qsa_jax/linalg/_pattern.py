@@ -2,8 +2,8 @@
 
 A pattern is fixed, hashable host data (numpy index arrays).  Everything that
 needs sorting is done once, in the constructor or lazily on first use, so that
-turning a values vector into a CSC matrix per call is a gather plus a
-segmented sum (``np.add.reduceat``): no sorting, no ``scipy.sparse`` coercion.
+turning a values vector into a CSC matrix per call is gathers only: no
+sorting, no ``scipy.sparse`` coercion.
 
 Convention shared by every solver in this package: the operator is the
 *Hermitian part* ``(A + A^H) / 2`` of the assembled matrix ``A``.  Store both
@@ -12,6 +12,14 @@ input the Hermitian part is ``A`` itself, bit for bit.  Gradients are exact
 gradients of this definition, so for each stored entry they are the real-form
 contraction of the symmetrised cotangent at that block.  Duplicated
 ``(row, col)`` entries are summed (COO semantics).
+
+Two CSC layouts implement this.  A *paired* pattern (every ``(r, c)`` stored
+once together with ``(c, r)``, every diagonal entry present: what mesh
+assembly produces) gets :class:`_PairedStructure`, built from the block
+pattern without sorting the expanded entries, whose CSC data are two gathers
+``(e_k + conj e_k') / 2``.  Any other pattern falls back to
+:class:`_Structure` (sort once, then a gather and a segmented sum).  Both give
+the same CSC matrix, bit for bit.
 """
 from __future__ import annotations
 
@@ -101,6 +109,131 @@ class _Structure:
         return a
 
 
+class _PairedStructure:
+    """CSC layout of the Hermitian part for a *paired* block pattern (see module docstring).
+
+    ``rows, cols`` are the block coordinates of the ``P`` stored blocks, ``partner[k]`` the
+    index of the block at ``(cols[k], rows[k])``, each block a ``bs x bs`` matrix whose
+    entries are ``entries[k * bs**2 + b * bs + a]`` (row ``b``, column ``a``, row-major: the
+    layout of ``complex_entries`` / ``real_entries``).  CSC slot ``(bs r + b, bs c + a)`` of
+    the Hermitian part is ``(e[k, b, a] + conj e[partner k, a, b]) / 2``.  Positions are
+    computed from the block pattern sorted once by (column, row); within a block column
+    the expanded rows ``bs r + b`` are already in order.
+    """
+
+    __slots__ = ("n", "lower", "is_complex", "digest", "indptr", "indices", "_idx", "_idx_t", "_diag_pos", "_n_entries")
+
+    def __init__(self, rows, cols, partner, n_blocks: int, bs: int, lower: bool, is_complex: bool, digest: str):
+        p = len(rows)
+        n = bs * n_blocks
+        order = np.lexsort((rows, cols))  # by block column, then block row
+        r, c, k = rows[order], cols[order], order
+        counts = np.bincount(c, minlength=n_blocks)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        rank = np.arange(p) - start[c]  # rank of the block within its block column
+        bsq = bs * bs
+        parts_pos, parts_row, parts_idx, parts_idx_t = [], [], [], []
+        if not lower:
+            lengths = np.repeat(bs * counts, bs)
+            indptr = np.concatenate([[0], np.cumsum(lengths)])
+            for a in range(bs):
+                for b in range(bs):
+                    parts_pos.append(bsq * start[c] + a * bs * counts[c] + bs * rank + b)
+                    parts_row.append(bs * r + b)
+                    parts_idx.append(k * bsq + b * bs + a)
+                    parts_idx_t.append(partner[k] * bsq + a * bs + b)
+            diag_blocks = np.flatnonzero(r == c)
+            dpos = [bsq * start[c[diag_blocks]] + a * bs * counts[c[diag_blocks]] + bs * rank[diag_blocks] + a
+                    for a in range(bs)]
+            diag_cols = [bs * c[diag_blocks] + a for a in range(bs)]
+        else:
+            strict = r > c
+            g = np.bincount(c[strict], minlength=n_blocks)  # strictly lower blocks per block column
+            lengths = (bs * g)[:, None] + (bs - np.arange(bs))[None, :]
+            indptr = np.concatenate([[0], np.cumsum(lengths.ravel())])
+            col_start = indptr[:-1].reshape(n_blocks, bs)
+            ks, rs, cs = k[strict], r[strict], c[strict]
+            rank_s = rank[strict] - (counts - g)[cs]  # rank among the strictly lower blocks
+            for a in range(bs):
+                for b in range(bs):
+                    parts_pos.append(col_start[cs, a] + (bs - a) + bs * rank_s + b)
+                    parts_row.append(bs * rs + b)
+                    parts_idx.append(ks * bsq + b * bs + a)
+                    parts_idx_t.append(partner[ks] * bsq + a * bs + b)
+            dk = k[r == c]
+            dc = c[r == c]
+            for a in range(bs):
+                for b in range(a, bs):
+                    parts_pos.append(col_start[dc, a] + (b - a))
+                    parts_row.append(bs * dc + b)
+                    parts_idx.append(dk * bsq + b * bs + a)
+                    parts_idx_t.append(partner[dk] * bsq + a * bs + b)
+            dpos = [col_start[dc, a] for a in range(bs)]
+            diag_cols = [bs * dc + a for a in range(bs)]
+        nnz = int(indptr[-1])
+        idx_t = np.int32 if max(n, nnz, p * bsq) < 2**31 - 1 else np.int64
+        pos = np.concatenate(parts_pos)
+        indices = np.empty(nnz, idx_t)
+        indices[pos] = np.concatenate(parts_row)
+        src = np.empty(nnz, idx_t)
+        src[pos] = np.concatenate(parts_idx)
+        src_t = np.empty(nnz, idx_t)
+        src_t[pos] = np.concatenate(parts_idx_t)
+        diag_pos = np.empty(n, idx_t)
+        diag_pos[np.concatenate(diag_cols)] = np.concatenate(dpos)
+        self.n = n
+        self.lower = lower
+        self.is_complex = is_complex
+        self.digest = digest
+        self.indptr = indptr.astype(idx_t)
+        self.indices = indices
+        self._idx, self._idx_t, self._diag_pos = src, src_t, diag_pos
+        self._n_entries = p * bsq
+
+    @property
+    def nnz(self) -> int:
+        return len(self.indices)
+
+    def data(self, entries: np.ndarray, diag: np.ndarray | None = None) -> np.ndarray:
+        """CSC data vector for COO ``entries`` (and an optional diagonal addition)."""
+        entries = np.asarray(entries)
+        if entries.shape != (self._n_entries,):
+            raise ValueError(f"expected {self._n_entries} entries, got shape {entries.shape}")
+        v = entries[self._idx]
+        vt = entries[self._idx_t]
+        if np.iscomplexobj(vt):
+            np.conjugate(vt, out=vt)
+        if diag is not None:  # (e + (conj e' + 2 d)) / 2: the rounding of _Structure's segmented sum
+            vt[self._diag_pos] += 2.0 * np.asarray(diag, v.dtype)
+        v += vt
+        v *= 0.5
+        return v
+
+    def csc(self, entries: np.ndarray, diag: np.ndarray | None = None) -> sp.csc_matrix:
+        """``scipy.sparse.csc_matrix`` of the Hermitian part (lower triangle if ``lower``)."""
+        a = sp.csc_matrix((self.data(entries, diag), self.indices, self.indptr), shape=(self.n, self.n))
+        a.has_sorted_indices = True
+        return a
+
+
+def _partners(rows, cols, n: int):
+    """Index of the entry at ``(c, r)`` for each entry ``(r, c)``, or None if the pattern is not paired."""
+    if len(rows) == 0:
+        return None
+    key = rows * n + cols
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    if np.any(sk[1:] == sk[:-1]):
+        return None  # duplicates
+    if np.count_nonzero(rows == cols) != n:
+        return None  # a missing diagonal entry
+    kt = cols * n + rows
+    pos = np.minimum(np.searchsorted(sk, kt), len(sk) - 1)
+    if not np.array_equal(sk[pos], kt):
+        return None  # an entry without its transposed partner
+    return order[pos]
+
+
 class _PatternBase:
     """Immutable, hashable (by digest) pattern; subclasses define the entry expansion."""
 
@@ -150,6 +283,19 @@ class _PatternBase:
             memo[key] = make()
         return memo[key]
 
+    @property
+    def partners(self):
+        """``partners[k]``: the entry at ``(cols[k], rows[k])``; None unless the pattern is paired."""
+        return self._cached("partners", lambda: _partners(self.rows, self.cols, self.shape[0]))
+
+    def _structure(self, kind: str, bs: int, lower: bool, is_complex: bool):
+        digest = _digest(self.digest, kind, lower)
+        partner = self.partners
+        if partner is not None:
+            return _PairedStructure(self.rows, self.cols, partner, self.shape[0], bs, lower, is_complex, digest)
+        coords = (self.rows, self.cols) if bs == 1 else _block_coords(self.rows, self.cols, bs)
+        return _Structure(*coords, bs * self.shape[0], lower, is_complex, digest)
+
 
 class SparsePattern(_PatternBase):
     """Sparsity pattern of a real square matrix (COO ``rows``, ``cols``).
@@ -185,10 +331,7 @@ class SparsePattern(_PatternBase):
 
     def structure(self, lower: bool) -> _Structure:
         """CSC layout of the symmetric part (``lower``: lower triangle only), built once."""
-        return self._cached(
-            ("structure", lower),
-            lambda: _Structure(self.rows, self.cols, self.n, lower, False, _digest(self.digest, "real", lower)),
-        )
+        return self._cached(("structure", lower), lambda: self._structure("real", 1, lower, False))
 
     def to_csc(self, values) -> sp.csc_matrix:
         """Full CSC matrix of the Hermitian part for ``values`` of shape (P,)."""
@@ -266,16 +409,22 @@ class QuaternionPattern(_PatternBase):
     def complex_entries(self, qvalues):
         """Complex-form COO entries (4P,): blocks ``[[z1, -conj z2], [z2, conj z1]]`` row-major."""
         xp = array_namespace(qvalues)
+        if xp is np:  # the same numbers, written into one buffer
+            q = np.asarray(qvalues)
+            out = np.empty((len(q), 4), np.result_type(q.dtype, np.complex64))
+            w, x, y, z = (q[:, i] for i in range(4))
+            out.real[:, 0], out.imag[:, 0] = w, x
+            out.real[:, 1], out.imag[:, 1] = -y, -z
+            out.real[:, 2], out.imag[:, 2] = y, -z
+            out.real[:, 3], out.imag[:, 3] = w, -x
+            return out.reshape(-1)
         w, x, y, z = (qvalues[:, i] for i in range(4))
         z1, z2 = w + 1j * x, y - 1j * z
         return xp.stack([z1, -z2.conj(), z2, z1.conj()], axis=1).reshape(-1)
 
     def complex_structure(self, lower: bool) -> _Structure:
         """CSC layout of the complex ``2V x 2V`` form (``lower``: lower triangle only)."""
-        return self._cached(
-            ("cstructure", lower),
-            lambda: _Structure(*self.complex_coords, 2 * self.n_blocks, lower, True, _digest(self.digest, "complex", lower)),
-        )
+        return self._cached(("cstructure", lower), lambda: self._structure("complex", 2, lower, True))
 
     def complex_form(self, qvalues) -> sp.csc_matrix:
         """Full complex ``2V x 2V`` CSC matrix (Hermitian part)."""
@@ -296,10 +445,7 @@ class QuaternionPattern(_PatternBase):
 
     def real_structure(self, lower: bool) -> _Structure:
         """CSC layout of the real ``4V x 4V`` form (``lower``: lower triangle only)."""
-        return self._cached(
-            ("rstructure", lower),
-            lambda: _Structure(*self.real_coords, 4 * self.n_blocks, lower, False, _digest(self.digest, "realform", lower)),
-        )
+        return self._cached(("rstructure", lower), lambda: self._structure("realform", 4, lower, False))
 
     def real_form(self, qvalues) -> sp.csc_matrix:
         """Full real ``4V x 4V`` CSC matrix (symmetric part)."""

@@ -1,14 +1,26 @@
 """Differentiable sparse solves: :func:`solve`, :func:`quaternion_solve`, :func:`laplacian_solve`.
 
-All three are ``x = S(values) b`` with ``S`` symmetric, so one ``custom_vjp``
-serves them: the backward pass is one more solve with the cached forward
-factor, ``b_bar = S x_bar``, and the values cotangent is the contraction of
-``A_bar = -b_bar x^T`` (symmetrised, since the operator is the Hermitian part
-of the assembled matrix) with each stored entry's parameterization:
+All three are ``x = S(values) b`` with ``S`` symmetric (``A^-1``, or ``A^+`` on zero-mean
+vectors for the Laplacian), so one ``custom_jvp`` serves them::
+
+    dx = S (db - dA x)
+
+where ``dA x`` is a pure-JAX sparse matvec of the tangent values (Hermitian part, like the
+operator itself) and ``S`` is applied by :func:`~qsa_jax.linalg._linear.apply_symmetric`: a
+solve with the cached forward factor that JAX knows to be self-transposed.  Forward mode
+(``jax.jvp``, ``jax.linearize``) therefore costs one solve per tangent, and reverse mode is
+the transpose of that JVP: one solve, ``b_bar = S x_bar``, and the values cotangent is the
+transposed matvec (JAX's own), i.e. the contraction of ``A_bar = -b_bar x^T`` with each
+stored entry's parameterization:
 
 * real entry ``(r, c)``: ``-(b_bar_r x_c + b_bar_c x_r) / 2`` summed over columns;
 * quaternion block ``(r, c)`` (real form ``L(q)``, and ``d<u, q v>/dq = u conj(v)``):
   ``-(b_bar_r conj(x_c) + x_r conj(b_bar_c)) / 2`` (Hamilton products).
+
+``vmap`` works over the primal and over all derivatives (``jacfwd``, ``jacrev``,
+``vmap(grad)``): a batch of tangents with one matrix is one multi-column solve.  The
+tangent map is itself differentiable, so second derivatives (Hessian-vector products)
+are available too.
 """
 from __future__ import annotations
 
@@ -21,29 +33,39 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ._backends import JaxPCG, get_backend
+from ._blas import limited
 from ._cache import CACHE, LOCK, value_digest
 from ._iterative import pcg
 from ._jaxutil import device_check, host_call, require_x64
+from ._linear import SymmetricOp, apply_symmetric
 from ._operators import coo_diagonal, coo_matvec
 from ._pattern import QuaternionPattern, SparsePattern
 from ._quaternion import complex_to_quaternion, qconj, qmul, quaternion_to_complex
 
 
-def host_factor(backend, pattern, values: np.ndarray, *, diag=None):
+def host_factor(backend, pattern, values: np.ndarray, *, diag=None, key: str | None = None, entries=None,
+                assemble=None):
     """Cached factor of the Hermitian part of ``pattern``'s matrix (plus ``diag``).
 
     For a :class:`QuaternionPattern` the complex form is factored; ``diag`` is
-    then a complex-form diagonal addition (length 2V).
+    then a complex-form diagonal addition (length 2V).  ``key``: the digest of
+    ``(values, diag)``, ``entries``: a callable returning the complex-form
+    entries, ``assemble``: a callable returning the CSC matrix the back end
+    reads, when the caller has them already.
     """
     lower = backend.triangle == "lower"
     if isinstance(pattern, QuaternionPattern):
         structure = pattern.complex_structure(lower)
-        entries = lambda: pattern.complex_entries(values)  # noqa: E731
+        if entries is None:
+            entries = lambda: pattern.complex_entries(values)  # noqa: E731
     else:
         structure = pattern.structure(lower)
         entries = lambda: values  # noqa: E731
-    key = value_digest(values, *(() if diag is None else (diag,)))
-    return CACHE.factor(backend, structure, key, lambda: structure.csc(entries(), diag))
+    if key is None:
+        key = value_digest(values, *(() if diag is None else (diag,)))
+    if assemble is None:
+        assemble = lambda: structure.csc(entries(), diag)  # noqa: E731
+    return CACHE.factor(backend, structure, key, assemble)
 
 
 @dataclass(frozen=True)
@@ -59,30 +81,58 @@ class _SolveProblem:
         return (2, 3) if self.kind == "quaternion" else (1, 2)
 
     # -- forward ----------------------------------------------------------------------------
-    def apply(self, values, b):
+    def apply(self, values, b, *, tangent: bool = False):
+        """``x = S(values) b``; ``tangent``: all-zero ``values`` give ``x = 0`` (see :class:`_SolveOp`)."""
         if self.backend.on_host:
             out = jax.ShapeDtypeStruct(b.shape, jnp.float64)
             # expand_dims: a vmap over right-hand sides becomes one solve with many columns.
-            return host_call(partial(_host_apply, self), out, values, b, vmap_method="expand_dims")
+            return host_call(partial(_host_apply, self, tangent), out, values, b, vmap_method="expand_dims")
+        if tangent:
+            return jax.lax.cond(
+                jnp.any(values != 0), lambda: _device_apply(self, values, b), lambda: jnp.zeros_like(b)
+            )
         return _device_apply(self, values, b)
 
-    # -- backward ---------------------------------------------------------------------------
-    def contract(self, bbar, x):
+    # -- tangent ----------------------------------------------------------------------------
+    def matvec(self, dvalues, x):
+        """``dA x`` for the Hermitian part of the matrix with entries ``dvalues`` (pure JAX)."""
         r, c = self.pattern.rows, self.pattern.cols
         if self.kind == "quaternion":
-            bt, xt = jnp.moveaxis(bbar, 1, -1), jnp.moveaxis(x, 1, -1)  # (V, k, 4)
-            g = qmul(bt[r], qconj(xt[c])) + qmul(xt[r], qconj(bt[c]))
-            return -0.5 * g.sum(axis=1)
-        return -0.5 * jnp.sum(bbar[r] * x[c] + bbar[c] * x[r], axis=-1)
+            n = self.pattern.n_blocks
+            xt = jnp.moveaxis(x, 1, -1)  # (V, k, 4)
+            dq = dvalues[:, None, :]
+            y = jax.ops.segment_sum(qmul(dq, xt[c]), r, n) + jax.ops.segment_sum(qmul(qconj(dq), xt[r]), c, n)
+            return jnp.moveaxis(0.5 * y, -1, 1)
+        return coo_matvec(r, c, dvalues, x, self.pattern.n)
 
 
-def _host_apply(problem: _SolveProblem, values: np.ndarray, b: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class _SolveOp(SymmetricOp):
+    """``t -> S(values) t`` for :func:`apply_symmetric`; ``dS[dv] t = -S dA(dv) S t``.
+
+    Tangent maps are only ever applied to values whose forward solve succeeded, with one
+    exception: solvers that build placeholder states by zero-filling a linearisation
+    (optimistix's Gauss-Newton family does, and evaluates them before discarding them).
+    So all-zero ``values`` map every tangent to zero instead of raising.
+    """
+
+    problem: _SolveProblem
+    name = "solve"
+
+    def apply(self, res, t):
+        return self.problem.apply(res[0], t, tangent=True)
+
+    def res_jvp(self, res, dots, t, out):
+        return -apply_symmetric(self, res, self.problem.matvec(dots[0], out))
+
+
+def _host_apply(problem: _SolveProblem, tangent: bool, values: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Host solve with leading batch axes (from ``vmap_method="expand_dims"``)."""
-    with LOCK:
-        return _host_apply_batched(problem, values, b)
+    with LOCK, limited():
+        return _host_apply_batched(problem, values, b, tangent)
 
 
-def _host_apply_batched(problem: _SolveProblem, values: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _host_apply_batched(problem: _SolveProblem, values: np.ndarray, b: np.ndarray, tangent: bool) -> np.ndarray:
     vcore, bcore = problem.core
     vb, bb = values.shape[: values.ndim - vcore], b.shape[: b.ndim - bcore]
     batch = np.broadcast_shapes(vb, bb)
@@ -92,16 +142,18 @@ def _host_apply_batched(problem: _SolveProblem, values: np.ndarray, b: np.ndarra
         bflat = np.broadcast_to(b, batch + ccore).reshape((-1,) + ccore)
         nb, k = bflat.shape[0], ccore[-1]
         cols = np.moveaxis(bflat, 0, -2).reshape(ccore[:-1] + (nb * k,))
-        x = _host_solve(problem, values.reshape(values.shape[-vcore:]), cols)
+        x = _host_solve(problem, values.reshape(values.shape[-vcore:]), cols, tangent)
         x = np.moveaxis(x.reshape(ccore[:-1] + (nb, k)), -2, 0)
         return x.reshape(batch + ccore)
     vflat = np.broadcast_to(values, batch + values.shape[-vcore:]).reshape((-1,) + values.shape[-vcore:])
     bflat = np.broadcast_to(b, batch + ccore).reshape((-1,) + ccore)
-    return np.stack([_host_solve(problem, v, bi) for v, bi in zip(vflat, bflat)]).reshape(batch + ccore)
+    return np.stack([_host_solve(problem, v, bi, tangent) for v, bi in zip(vflat, bflat)]).reshape(batch + ccore)
 
 
-def _host_solve(problem: _SolveProblem, values: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _host_solve(problem: _SolveProblem, values: np.ndarray, b: np.ndarray, tangent: bool = False) -> np.ndarray:
     values = np.ascontiguousarray(values, np.float64)
+    if tangent and not values.any():
+        return np.zeros(b.shape)  # placeholder linearisation (see _SolveOp)
     pattern, backend = problem.pattern, problem.backend
     if problem.kind == "real":
         return host_factor(backend, pattern, values).solve(b)
@@ -161,23 +213,29 @@ def _device_solve(problem: _SolveProblem, values, b):
     return x, res.converged, res.residual
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _symmetric_solve(problem: _SolveProblem, values, b):
     return problem.apply(values, b)
 
 
-def _symmetric_solve_fwd(problem, values, b):
-    x = problem.apply(values, b)
-    return x, (values, x)
+def _is_zero(t) -> bool:
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
 
 
-def _symmetric_solve_bwd(problem, res, xbar):
-    values, x = res
-    bbar = problem.apply(values, xbar)  # S is symmetric: one solve with the cached factor
-    return problem.contract(bbar, x), bbar
+def _symmetric_solve_jvp(problem, primals, tangents):
+    values, b = primals
+    dvalues, db = tangents
+    x = _symmetric_solve(problem, values, b)  # itself differentiable: higher orders work
+    rhs = None if _is_zero(db) else db
+    if not _is_zero(dvalues):
+        dax = problem.matvec(dvalues, x)
+        rhs = -dax if rhs is None else rhs - dax
+    if rhs is None:
+        return x, jnp.zeros_like(x)
+    return x, apply_symmetric(_SolveOp(problem), (values,), rhs)  # S symmetric: one solve, both modes
 
 
-_symmetric_solve.defvjp(_symmetric_solve_fwd, _symmetric_solve_bwd)
+_symmetric_solve.defjvp(_symmetric_solve_jvp, symbolic_zeros=True)
 
 
 def _prepare(pattern, cls, values, b, values_shape, b_ndims, what):
@@ -202,7 +260,7 @@ def solve(
 ) -> Float[Array, "n *k"]:
     """Solve ``A x = b`` for a real symmetric positive definite sparse ``A``.
 
-    Differentiable in ``values`` and ``b`` (reverse mode), usable under ``jit``
+    Differentiable in ``values`` and ``b`` (forward and reverse mode), usable under ``jit``
     and ``vmap``.  ``A`` is the symmetric part of the matrix with ``values`` at
     ``(pattern.rows, pattern.cols)``: store both triangles.
 

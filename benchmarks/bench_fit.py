@@ -1,0 +1,123 @@
+"""Fitting benchmark: steps and time to tolerance for each solver of ``fit_curvature_potential``.
+
+Round trips on shared meshes (wolf0, 4.3k vertices; blub, 7.1k): a target is made by
+``spin_transform(source, ρ_true)`` with a smooth ρ_true, and each solver fits it from the
+Eq. 3.6 initial guess. The first-order baseline, measured in the same run, is optax Adam on the
+same loss (learning rate tuned on the smaller mesh). Reported: steps, loss evaluations, wall
+time to reach a relative shape distance ≤ tol (or the best reached within the budget), and the
+ratio of each solver's time to Adam's.
+
+Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
+Writes benchmarks/results/bench_fit.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import qsa_jax as qsa
+from qsa_jax.fit import half_density_potential, procrustes_align, shape_distance
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("QSA_SHARED_DATA", ROOT.parent / "shared" / "data"))
+OUT = ROOT / "benchmarks" / "results" / "bench_fit.json"
+
+
+def unit(mesh):
+    v = np.asarray(mesh.vertices)
+    c = v.mean(0)
+    return mesh.with_vertices((v - c) / np.abs(v - c).max())
+
+
+def problem(name):
+    source = unit(qsa.load_mesh(DATA / name))
+    x, y, z = np.asarray(source.vertices).T
+    rho_true = 1.5 * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z)
+    return source, qsa.spin_transform(source, rho_true).mesh
+
+
+def adam(source, target, tol, budget_s, lr):
+    """optax Adam on the same similarity-invariant loss, from the same initial guess."""
+    w = qsa.geometry.vertex_areas(target)
+    y = target.vertices
+
+    def loss(rho):
+        x = qsa.spin_transform(source, rho).vertices
+        _, (s, r, t) = procrustes_align(jax.lax.stop_gradient(x), y, w)
+        aligned = s * x @ r.T + t
+        wn = w / jnp.sum(w)
+        scale = jnp.sum(wn[:, None] * (y - wn @ y) ** 2)
+        return 0.5 * jnp.sum(wn[:, None] * (aligned - y) ** 2) / scale
+
+    step_fn = jax.jit(jax.value_and_grad(loss))
+    opt = optax.adam(lr)
+    rho = half_density_potential(source, target)
+    state = opt.init(rho)
+    start, steps, best = time.perf_counter(), 0, np.inf
+    while time.perf_counter() - start < budget_s:
+        value, grad = step_fn(rho)
+        best = min(best, float(np.sqrt(2 * value)))
+        steps += 1
+        if best <= tol:
+            break
+        updates, state = opt.update(grad, state)
+        rho = optax.apply_updates(rho, updates)
+    return dict(solver="adam (baseline)", steps=steps, evaluations=steps,
+                seconds=time.perf_counter() - start, distance=best, reached=best <= tol)
+
+
+def run_solver(source, target, solver, tol, max_steps):
+    start = time.perf_counter()
+    fit = qsa.fit_curvature_potential(source, target, solver=solver, max_steps=max_steps,
+                                      rtol=tol * 1e-2, atol=tol * 1e-4)
+    seconds = time.perf_counter() - start
+    return dict(solver=solver, steps=fit.steps, evaluations=len(fit.history), seconds=seconds,
+                distance=fit.distance, reached=fit.distance <= tol, converged=fit.converged)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="wolf0 only, fewer steps")
+    p.add_argument("--tol", type=float, default=1e-6)
+    p.add_argument("--meshes", nargs="*", default=["tosca_wolf0.off", "crane_blub.obj"])
+    p.add_argument("--adam-budget", type=float, default=120.0, help="seconds for the baseline")
+    args = p.parse_args()
+    meshes = args.meshes[:1] if args.quick else args.meshes
+    max_steps = 10 if args.quick else 40
+    results = {"load_average": os.getloadavg(), "tol": args.tol, "meshes": {}}
+    print(f"load average {os.getloadavg()}; tolerance: relative shape distance ≤ {args.tol:g}")
+    for name in meshes:
+        if not (DATA / name).exists():
+            print(f"skip {name}: not found in {DATA}")
+            continue
+        source, target = problem(name)
+        print(f"\n{name}: V={source.n_vertices}, F={source.n_faces}")
+        # warm the compilation caches so that every solver is timed without jit compile
+        qsa.spin_transform(source, np.zeros(source.n_vertices)).vertices.block_until_ready()
+        rows = [adam(source, target, args.tol, args.adam_budget, lr=0.05)]
+        for solver in ("levenberg_marquardt", "gauss_newton", "bfgs"):
+            rows.append(run_solver(source, target, solver, args.tol, max_steps))
+        base = rows[0]["seconds"]
+        print(f"{'solver':22s} {'steps':>6s} {'evals':>6s} {'seconds':>9s} {'distance':>10s} "
+              f"{'reached':>8s} {'time/adam':>9s}")
+        for r in rows:
+            r["ratio_to_adam"] = r["seconds"] / base
+            print(f"{r['solver']:22s} {r['steps']:6d} {r['evaluations']:6d} {r['seconds']:9.2f} "
+                  f"{r['distance']:10.2e} {str(r['reached']):>8s} {r['ratio_to_adam']:9.2f}")
+        results["meshes"][name] = dict(V=source.n_vertices, F=source.n_faces, rows=rows)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(results, indent=2))
+    print(f"\nwrote {OUT}")
+
+
+if __name__ == "__main__":
+    main()
