@@ -225,6 +225,20 @@ def cmd_fit(args):
         _render(png, fitted, fit.rho, f"fitted ρ (distance {fit.distance:.2e})", "ρ", True, [])
 
 
+def cmd_aiap(args):
+    from .isometric import aiap_from_args
+
+    inputs = [args.source] + [p for p in (args.rho, args.target_pose) if p]
+    out = _output_path(args.output, inputs, args.overwrite)
+    result = aiap_from_args(args.source, rho_path=args.rho, target_pose_path=args.target_pose,
+                            output=out, weight=args.weight, overwrite=True, progress=_log)
+    m = result.metrics
+    print(f"aiap ({result.method}, weight {result.weight:g}): {result.iterations} iterations, "
+          f"{'converged' if result.converged else 'NOT converged'}; edge distortion mean "
+          f"{m['edge_mean']:.4f} max {m['edge_max']:.4f}; area distortion mean {m['area_mean']:.4f}; "
+          f"angle change {m['angle_mean_deg']:.3f}°; ρ misfit {m['rho_misfit']:.3e} → {out}")
+
+
 def cmd_demo(args):
     import trimesh
 
@@ -290,6 +304,15 @@ def _parser() -> argparse.ArgumentParser:
                    choices=("levenberg_marquardt", "gauss_newton", "bfgs"))
     c.add_argument("--max-steps", type=int, default=30)
     c.add_argument("--smoothness", type=float, default=0.0)
+    c.add_argument("--overwrite", action="store_true")
+
+    c = command("aiap", cmd_aiap, "as-isometric-as-possible spin transformation (Ch. 7)")
+    c.add_argument("source")
+    group = c.add_mutually_exclusive_group(required=True)
+    group.add_argument("--rho", help="text file, one ρ per vertex")
+    group.add_argument("--target-pose", help="mesh with the same faces; ρ from Eq. 3.6")
+    c.add_argument("-o", "--output", required=True)
+    c.add_argument("--weight", type=float)
     c.add_argument("--overwrite", action="store_true")
 
     c = command("demo", cmd_demo, "spin-transform a generated sphere; writes OBJ and PNG")
