@@ -398,6 +398,8 @@ def figure_convergence(thm: dict, path: Path):
             ax.loglog(h, s[name], "o-", label=label)
         ax.set_xlabel("mean edge length h")
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xticks(h)
+        ax.set_xticklabels([f"{x:.3g}" for x in h])
         ax.set_title("unit icosphere, levels " + ", ".join(map(str, s.get("levels", [])))
                      if key == "sphere" else "spot (area 4π), Loop subdivision "
                      + ", ".join(map(str, s.get("loop_levels", []))))

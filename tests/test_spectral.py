@@ -21,7 +21,6 @@ import pytest
 import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
-import trimesh
 from conftest import icosphere, load_shared, random_rigid_motion, rel_max_err
 
 import qsa_jax  # noqa: F401
