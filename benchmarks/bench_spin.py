@@ -678,7 +678,7 @@ def _plot(rows, path: Path) -> None:
 
     rows = sorted(rows, key=lambda r: r["V"])
     v = np.array([r["V"] for r in rows], float)
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = plt.subplots(figsize=(10, 5.2))
     series = [
         ("lib_first_s", "qsa_jax first call (JIT compile + factorisations)", "o-", "C3"),
         ("lib_cold_s", "qsa_jax compiled, factorisations redone", "s-", "C1"),
@@ -693,7 +693,7 @@ def _plot(rows, path: Path) -> None:
     for r in rows:  # baseline points that are not plain converged runs
         flag = "extrapolated" if r.get("base_extrapolated") else ("stalled at 1.3e-10" if r.get("base_stalled") else None)
         if flag and r.get("base_cold_s"):
-            ax.annotate(f"baseline {flag}", (r["V"], r["base_cold_s"]), textcoords="offset points", xytext=(-90, 6),
+            ax.annotate(f"baseline {flag}", (r["V"], r["base_cold_s"]), textcoords="offset points", xytext=(-110, -14),
                         fontsize=7, color="C0")
     for key, (mesh_name, style) in {"armadillo_converged_s": ("stanford_armadillo.obj", "C1"),
                                     "igea_converged_s": ("cyberware_igea.ply", "C1"),
@@ -719,7 +719,7 @@ def _plot(rows, path: Path) -> None:
     ax.set_title(f"spin transformation, converged to 1e-10 (shared 2-core machine, load ≈ {_fmt(load, '.1f')})",
                  fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
