@@ -571,7 +571,7 @@ def test_linearize_transpose_matches_vjp():
         y, lin = jax.linearize(f, *args)
         ct = jax.tree_util.tree_map(lambda t: jnp.asarray(rng.standard_normal(t.shape)), y)
         la.reset_counters()
-        got = jax.linear_transpose(lin, *args)(ct)
+        got = jax.jit(jax.linear_transpose(lin, *args))(ct)  # (jit: faster than eager dispatch)
         if name == "solve":
             assert la.counters()["solves"] == 1  # the transpose is one solve with the cached factor
         else:
@@ -601,8 +601,9 @@ def test_vmap_over_derivatives():
     single = jax.jit(jax.grad(g))(qv, mass, 1.0)
     np.testing.assert_allclose(batched, cs[:, None, None] * single[None], rtol=1e-8, atol=1e-12)
     scales = jnp.array([1.0, 1.5])
-    gv = jax.grad(lambda m: jnp.sum(jax.vmap(lambda s: la.smallest_eigenpair(pq, s * qv, m)[1])(scales)))(mass)
-    ref = sum(jax.grad(lambda m: la.smallest_eigenpair(pq, s * qv, m)[1])(mass) for s in (1.0, 1.5))
+    gv = jax.jit(jax.grad(lambda m: jnp.sum(jax.vmap(lambda s: la.smallest_eigenpair(pq, s * qv, m)[1])(scales))))(mass)
+    grad_s = jax.jit(jax.grad(lambda m, s: la.smallest_eigenpair(pq, s * qv, m)[1]))
+    ref = grad_s(mass, 1.0) + grad_s(mass, 1.5)
     np.testing.assert_allclose(gv, ref, rtol=1e-8, atol=1e-12)
 
 

@@ -524,11 +524,12 @@ def test_factors_are_reused():
     # values differently, so each holds its own Laplacian factor.
     jax.block_until_ready(spin_transform(mesh, rho).vertices)
     linalg.reset_counters()
-    jax.block_until_ready(spin_transform(mesh, 1.1 * rho).vertices)
+    # potentials far apart: a nearby rho would warm-start from the previous factor instead
+    jax.block_until_ready(spin_transform(mesh, -rho).vertices)
     fwd = linalg.counters()
-    jax.block_until_ready(grad(1.2 * rho))
+    jax.block_until_ready(grad(2.0 * rho))
     linalg.reset_counters()
-    jax.block_until_ready(grad(1.3 * rho))
+    jax.block_until_ready(grad(-2.0 * rho))
     bwd = linalg.counters()
     print(f"\n[factors] forward with a new rho: {fwd}\n[factors] grad with a new rho: {bwd}")
     # a new rho: E(rho) is factored once; the Laplacian (depends on the mesh only) is a cache hit

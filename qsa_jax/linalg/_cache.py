@@ -183,12 +183,23 @@ class _EigenCache:
             while len(self.warm) > self.max_patterns:
                 self.warm.popitem(last=False)
 
-    def alias(self, key, target=None):
-        """Record (``target`` given) or look up the factor key that stands in for ``key``."""
+    def alias(self, key, target=None, max_uses: int | None = None):
+        """Record (``target`` given) or look up the factor key that stands in for ``key``.
+
+        A lookup counts as a use; after ``max_uses`` uses (set when recording) the alias is
+        dropped and None returned, so that the caller factors the actual values.
+        """
         with LOCK:
             if target is None:
-                return self.aliases.get(key)
-            self.aliases[key] = target
+                entry = self.aliases.get(key)
+                if entry is None:
+                    return None
+                entry[1] += 1
+                if entry[2] is not None and entry[1] > entry[2]:
+                    del self.aliases[key]
+                    return None
+                return entry[0]
+            self.aliases[key] = [target, 0, max_uses]
             while len(self.aliases) > 4 * self.max_patterns:
                 self.aliases.popitem(last=False)
             return target

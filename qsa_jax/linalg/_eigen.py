@@ -347,6 +347,10 @@ def _adjoint_message(problem: _EigenProblem):
 # factorization, until convergence slows down (_Precond).
 WARM_START_GAP_FRACTION = 0.1
 WARM_START_MAX_CHANGE = 1e-2
+# A stale preconditioner costs the tangent maps' projected PCG a few iterations each: fine for a
+# gradient (one or two applications), not for a Gauss-Newton solve (hundreds), so only the first
+# few tangent applications use it; later ones factor the actual values.
+STALE_TANGENT_USES = 2
 
 
 def _close(q, q_old) -> bool:
@@ -390,8 +394,8 @@ def _host_forward(problem, qvalues, mass, x0):
             y0 = _initial_block(problem, x0, np)
         lam, gamma, info, ok, res = _run(problem, ops, y0, np, full=True)
         precond = ops.precond
-        if precond.stale:  # converged with the old factor: the backward pass will use it too
-            EIGEN.alias((problem.pattern.digest, problem.backend, fkey), last["fkey"])
+        if precond.stale:  # converged with the old factor: the first tangent maps use it too
+            EIGEN.alias((problem.pattern.digest, problem.backend, fkey), last["fkey"], max_uses=STALE_TANGENT_USES)
         if ok:
             EIGEN.store_result(rkey, (lam, np.float64(gamma), info))
             if problem.method == "lanczos":

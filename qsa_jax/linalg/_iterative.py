@@ -280,6 +280,9 @@ def lanczos(matvec: Callable, mvec, precond: Callable, y0, *, tol, max_iter: int
 
     for j in range(y0.shape[1]):
         add(y0[:, j])
+    if k == 0:  # e.g. x0 = 0: a random start instead
+        rng = np.random.default_rng(0)
+        add(rng.standard_normal(n) + 1j * rng.standard_normal(n))
     monitor = getattr(precond, "monitor", None)  # sees every residual (e.g. to replace a stale preconditioner)
     it = 0
     while True:
