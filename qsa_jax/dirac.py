@@ -151,35 +151,77 @@ def mesh_adjoint(mesh: Mesh, A: sparse.BCOO) -> sparse.BCOO:
 
 
 @functools.lru_cache(maxsize=32)
-def _half_edge_forward(topology) -> np.ndarray:
-    """(F, 3) bool: the half-edge opposite corner c runs from the lower to the higher index."""
-    f = topology.faces
-    return f[:, [1, 2, 0]] < f[:, [2, 0, 1]]
+def _half_edge_layout(topology) -> tuple[np.ndarray, np.ndarray]:
+    """Static maps for the per-half-edge assembly, corner-major (slot ``c·F + t``).
+
+    Returns ``sign`` (3, F): +1 where the half-edge opposite corner c of face t runs from the
+    lower to the higher vertex index, else −1; and ``slots`` (2, E): the two half-edge slots of
+    each edge (a boundary edge's second slot is ``3F``, a zero pad).
+    """
+    f, F = topology.faces, topology.n_faces
+    sign = np.where(f[:, [1, 2, 0]] < f[:, [2, 0, 1]], 1.0, -1.0).T
+    edge_of_slot = topology.face_edges.T.reshape(-1)
+    order = np.argsort(edge_of_slot, kind="stable")
+    counts = np.bincount(edge_of_slot, minlength=len(topology.edges))
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slots = np.full((2, len(topology.edges)), 3 * F)
+    slots[0] = order[first]
+    two = counts == 2
+    slots[1, two] = order[first[two] + 1]
+    return sign, slots
+
+
+def _cross(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@functools.partial(jax.jit, static_argnames="rho_on")
+def _spin_blocks_soa(mesh: Mesh, rho, rho_on: str) -> Float[Array, "4 P"]:
+    # Written on lists of (F,) vectors, one per coordinate and corner: XLA fuses and vectorises
+    # these along the faces, while (F, 3, 3) arrays with tiny minor axes ran 6× slower on CPU.
+    t = mesh.topology
+    faces = t.faces.T  # (3, F), static
+    p = mesh.vertices.T[:, faces]  # (3 coords, 3 corners, F)
+    corner = [[p[k, c] for k in range(3)] for c in range(3)]
+    e = [[corner[(c + 2) % 3][k] - corner[(c + 1) % 3][k] for k in range(3)] for c in range(3)]
+    area = 0.5 * jnp.sqrt(sum(x**2 for x in _cross(e[0], e[1])))
+    inv = 1.0 / (4 * area)
+    r = list(rho[faces]) if rho_on == "vertex" else [rho] * 3
+    # Eq. (4.5) per face and corner pair (a, b): −e_a e_b/(4A) + (ρ_a e_b − ρ_b e_a)/6 + A ρ_a ρ_b/9
+    # with e_a e_b = −e_a·e_b + e_a × e_b. The local matrix is Hermitian, so only the pairs
+    # (c+1, c+2) — one per half-edge — and the (real) diagonal are computed.
+    sign, slots = _half_edge_layout(t)
+    half = [[], [], [], []]  # quaternion component → per corner (F,)
+    for c in range(3):
+        a, b = (c + 1) % 3, (c + 2) % 3
+        half[0].append(_dot(e[a], e[b]) * inv + area * r[a] * r[b] / 9)
+        cross = _cross(e[a], e[b])
+        for k in range(3):
+            # oriented as the entry (lower index, higher index): E_ba = conj(E_ab)
+            half[k + 1].append(sign[c] * (-cross[k] * inv + (r[a] * e[b][k] - r[b] * e[a][k]) / 6))
+    half = jnp.stack([jnp.concatenate(h + [jnp.zeros(1)]) for h in half])  # (4, 3F + 1)
+    edge = half[:, slots[0]] + half[:, slots[1]]  # (4, E): two gathers, no scatter
+    diag = jnp.concatenate([_dot(e[c], e[c]) * inv + area * r[c] ** 2 / 9 for c in range(3)])
+    diag = jax.ops.segment_sum(diag, faces.reshape(-1), t.n_vertices)
+    conj = jnp.array([1.0, -1.0, -1.0, -1.0])[:, None]
+    diag4 = jnp.pad(diag[None], ((0, 3), (0, 0)))
+    return jnp.concatenate([diag4, edge, conj * edge], axis=1)[:, t.pattern_source]
 
 
 @functools.partial(jax.jit, static_argnames="rho_on")
 def _spin_blocks(mesh: Mesh, rho, rho_on: str) -> Float[Array, "P 4"]:
-    t = mesh.topology
-    e = edge_vectors(mesh.vertices, mesh.faces)  # (F, 3, 3): e[:, c] opposite corner c
-    area = face_areas(mesh)[:, None]
-    r = rho[mesh.faces] if rho_on == "vertex" else jnp.repeat(rho[:, None], 3, axis=1)
-    # Eq. (4.5) per face and corner pair (a, b): −e_a e_b/(4A) + (ρ_a e_b − ρ_b e_a)/6 + A ρ_a ρ_b/9
-    # with e_a e_b = −e_a·e_b + e_a × e_b. The local matrix is Hermitian, so only the pairs
-    # (c+1, c+2) — one per half-edge — and the (real) diagonal are computed.
-    ea, eb = e[:, [1, 2, 0]], e[:, [2, 0, 1]]
-    ra, rb = r[:, [1, 2, 0]], r[:, [2, 0, 1]]
-    real = jnp.sum(ea * eb, -1) / (4 * area) + area * ra * rb / 9
-    imag = -jnp.cross(ea, eb) / (4 * area[..., None]) + (ra[..., None] * eb - rb[..., None] * ea) / 6
-    # orient every half-edge's block as the entry (lower index, higher index): E_ba = conj(E_ab)
-    imag = jnp.where(_half_edge_forward(t)[..., None], imag, -imag)
-    edge_real = jax.ops.segment_sum(real.reshape(-1), t.face_edges.reshape(-1), len(t.edges))
-    edge_imag = jax.ops.segment_sum(imag.reshape(-1, 3), t.face_edges.reshape(-1), len(t.edges))
-    diag = jax.ops.segment_sum((jnp.sum(e * e, -1) / (4 * area) + area * r**2 / 9).reshape(-1),
-                               mesh.faces.reshape(-1), t.n_vertices)
-    real_all = jnp.concatenate([diag, edge_real, edge_real])
-    imag_all = jnp.concatenate([jnp.zeros((t.n_vertices, 3)), edge_imag, -edge_imag])
-    order = t.pattern_source
-    return jnp.concatenate([real_all[order, None], imag_all[order]], axis=1)
+    return _spin_blocks_soa(mesh, rho, rho_on).T
+
+
+@functools.partial(jax.jit, static_argnames="rho_on")
+def _spin_real_data(mesh: Mesh, rho, rho_on: str) -> Float[Array, " 16P"]:
+    """Values of the real form: the 4×4 blocks ``L(E_ij)`` (Eq. 4.1), block-major."""
+    w, x, y, z = _spin_blocks_soa(mesh, rho, rho_on)
+    return jnp.stack([w, -x, -y, -z, x, w, -z, y, y, z, w, -x, z, -y, x, w], axis=1).reshape(-1)
 
 
 def spin_matrix_blocks(mesh: Mesh, rho, rho_on: str = "vertex") -> Float[Array, "P 4"]:
@@ -213,9 +255,10 @@ def spin_matrix(mesh: Mesh, rho, rho_on: str = "vertex") -> sparse.BCOO:
     >>> float(abs(E @ np.tile([1., 0, 0, 0], mesh.n_vertices)).max()) < 1e-12
     True
     """
-    values = spin_matrix_blocks(mesh, rho, rho_on)
+    data = _spin_real_data(mesh, check_rho(mesh, rho, rho_on), rho_on)
     n = 4 * mesh.n_vertices
-    return quaternion_bcoo(values, pattern_block_indices(mesh.topology, 4), (n, n))
+    return sparse.BCOO((data, pattern_block_indices(mesh.topology, 4)), shape=(n, n),
+                       unique_indices=True)
 
 
 @jax.jit
