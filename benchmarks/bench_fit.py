@@ -3,9 +3,12 @@
 Round trips on shared meshes (wolf0, 4.3k vertices; blub, 7.1k): a target is made by
 ``spin_transform(source, ρ_true)`` with a smooth ρ_true, and each solver fits it from the
 Eq. 3.6 initial guess. The first-order baseline, measured in the same run, is optax Adam on the
-same loss (learning rate tuned on the smaller mesh). Reported: steps, loss evaluations, wall
-time to reach a relative shape distance ≤ tol (or the best reached within the budget), and the
-ratio of each solver's time to Adam's.
+same loss (learning rate tuned on the smaller mesh). Reported per solver: steps, loss
+evaluations, wall time, the distance reached, and the wall time to reach each of the
+milestones 1e-2 … 1e-6 (from the loss history; "—" if never reached), with the ratio to
+Adam's time for the same milestone. Each solver has a step budget (LM 20, GN 8, BFGS 60
+evaluations; Adam a time budget), so the table compares the speed of the descent, not who
+was given more time.
 
 Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
 Writes benchmarks/results/bench_fit.json.
@@ -63,16 +66,32 @@ def adam(source, target, tol, budget_s, lr):
     rho = half_density_potential(source, target)
     state = opt.init(rho)
     start, steps, best = time.perf_counter(), 0, np.inf
+    history = []
     while time.perf_counter() - start < budget_s:
         value, grad = step_fn(rho)
         best = min(best, float(np.sqrt(2 * value)))
         steps += 1
+        history.append((steps, time.perf_counter() - start, float(value)))
         if best <= tol:
             break
         updates, state = opt.update(grad, state)
         rho = optax.apply_updates(rho, updates)
     return dict(solver="adam (baseline)", steps=steps, evaluations=steps,
-                seconds=time.perf_counter() - start, distance=best, reached=best <= tol)
+                seconds=time.perf_counter() - start, distance=best, reached=best <= tol,
+                milestones=milestones(history))
+
+
+MILESTONES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+STEPS = {"levenberg_marquardt": 20, "gauss_newton": 8, "bfgs": 60}
+
+
+def milestones(history):
+    """Seconds until the distance sqrt(2·loss) first fell to each milestone (None if never)."""
+    out = {}
+    for m in MILESTONES:
+        hit = [s for _, s, loss in history if np.sqrt(2 * loss) <= m]
+        out[f"{m:.0e}"] = hit[0] if hit else None
+    return out
 
 
 def run_solver(source, target, solver, tol, max_steps):
@@ -81,7 +100,8 @@ def run_solver(source, target, solver, tol, max_steps):
                                       rtol=tol * 1e-2, atol=tol * 1e-4)
     seconds = time.perf_counter() - start
     return dict(solver=solver, steps=fit.steps, evaluations=len(fit.history), seconds=seconds,
-                distance=fit.distance, reached=fit.distance <= tol, converged=fit.converged)
+                distance=fit.distance, reached=fit.distance <= tol, converged=fit.converged,
+                milestones=milestones(fit.history))
 
 
 def main():
@@ -92,7 +112,7 @@ def main():
     p.add_argument("--adam-budget", type=float, default=120.0, help="seconds for the baseline")
     args = p.parse_args()
     meshes = args.meshes[:1] if args.quick else args.meshes
-    max_steps = 10 if args.quick else 40
+    scale = 0.5 if args.quick else 1.0
     results = {"load_average": os.getloadavg(), "tol": args.tol, "meshes": {}}
     print(f"load average {os.getloadavg()}; tolerance: relative shape distance ≤ {args.tol:g}")
     for name in meshes:
@@ -103,16 +123,21 @@ def main():
         print(f"\n{name}: V={source.n_vertices}, F={source.n_faces}")
         # warm the compilation caches so that every solver is timed without jit compile
         qsa.spin_transform(source, np.zeros(source.n_vertices)).vertices.block_until_ready()
-        rows = [adam(source, target, args.tol, args.adam_budget, lr=0.05)]
-        for solver in ("levenberg_marquardt", "gauss_newton", "bfgs"):
-            rows.append(run_solver(source, target, solver, args.tol, max_steps))
-        base = rows[0]["seconds"]
-        print(f"{'solver':22s} {'steps':>6s} {'evals':>6s} {'seconds':>9s} {'distance':>10s} "
-              f"{'reached':>8s} {'time/adam':>9s}")
+        rows = [adam(source, target, args.tol, args.adam_budget * scale, lr=0.05)]
+        for solver, steps in STEPS.items():
+            rows.append(run_solver(source, target, solver, args.tol, max(2, int(steps * scale))))
+        base = rows[0]["milestones"]
+        keys = [f"{m:.0e}" for m in MILESTONES]
+        print(f"{'solver':20s} {'steps':>5s} {'evals':>5s} {'seconds':>8s} {'distance':>9s} | "
+              + " ".join(f"{'t(' + k + ')':>9s}" for k in keys) + " | time/adam per milestone")
         for r in rows:
-            r["ratio_to_adam"] = r["seconds"] / base
-            print(f"{r['solver']:22s} {r['steps']:6d} {r['evaluations']:6d} {r['seconds']:9.2f} "
-                  f"{r['distance']:10.2e} {str(r['reached']):>8s} {r['ratio_to_adam']:9.2f}")
+            ms = r["milestones"]
+            r["ratio_to_adam"] = {k: (ms[k] / base[k] if ms[k] is not None and base[k] else None)
+                                  for k in keys}
+            fmt = lambda v, f: "—" if v is None else format(v, f)  # noqa: E731
+            print(f"{r['solver']:20s} {r['steps']:5d} {r['evaluations']:5d} {r['seconds']:8.1f} "
+                  f"{r['distance']:9.2e} | " + " ".join(f"{fmt(ms[k], '.1f'):>9s}" for k in keys)
+                  + " | " + " ".join(fmt(r["ratio_to_adam"][k], ".2f") for k in keys))
         results["meshes"][name] = dict(V=source.n_vertices, F=source.n_faces, rows=rows)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(results, indent=2))

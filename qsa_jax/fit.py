@@ -9,18 +9,29 @@ differentiated (its derivative blows up on near-symmetric shapes).
 
 Solvers (all optimistix, matrix-free):
 
-* ``"levenberg_marquardt"`` (default) and ``"gauss_newton"``: the Jacobian is never formed;
-  ``lineax.Normal(lineax.CG)`` solves each step with Jacobian–vector products (forward mode,
-  through the library's custom JVPs of the eigen- and Poisson solves) and their transposes.
+* ``"levenberg_marquardt"`` (default): an optimistix ``AbstractGaussNewton`` built from
+  :class:`DampedGaussNewtonDescent` (each damped step by truncated CG on Jacobian–vector
+  products and their transposes, through the library's custom JVPs of the eigen- and Poisson
+  solves; never a Jacobian matrix) and a trust-region update tuned for sloppy problems
+  (:class:`_LevenbergMarquardt`). The first damping is set relative to ‖J‖² (power iteration).
   Dense QR, optimistix's default, needs (3V × V) memory and does not scale.
+* ``"gauss_newton"``: optimistix ``GaussNewton`` with ``lineax.Normal`` of truncated CG (full
+  steps: measured to diverge from the Eq. 3.6 start; kept for comparison).
 * ``"bfgs"``: quasi-Newton on the scalar loss (reverse mode).
+
+The fit is *sloppy*: the singular values of the ρ → shape Jacobian fall like 1/λ_k² over the
+Laplacian eigenvalues λ_k, and faster at the mesh scale (measured on a 642-vertex sphere:
+σ_1 = 3.7e-2, σ_600 = 1.1e-6, then the constant's 3e-14). The smooth part of ρ is found in a
+few steps; mesh-scale components of ρ move the shape by less than 1e-6 and are recovered
+slowly, so the last decade of the distance costs most of the steps.
 
 :func:`recover_curvature_potential` solves the inverse problem of Sec. 7.3 on the sparsity
 pattern only (O(V) residuals, not the thesis' (4V)² dense equations): an initial guess from
 the part of ``E`` that is linear in ρ, then Levenberg–Marquardt with autodiff Jacobians.
 
 What is not identifiable from a shape: a constant added to ρ (absorbed by the eigenvalue,
-and removed by the ``"mean"`` normalisation) — see the README, "Identifiability".
+and removed by the ``"mean"`` normalisation) exactly; mesh-scale oscillations of ρ in
+practice (above) — see the README, "Identifiability".
 """
 
 from __future__ import annotations
@@ -28,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -40,7 +52,6 @@ from jax.experimental import sparse
 from .dirac import check_rho, spin_matrix_blocks
 from .geometry import (
     apply_cotan_laplacian,
-    cotan_laplacian,
     cotan_weights,
     mean_curvature_half_density,
     vertex_areas,
@@ -51,6 +62,7 @@ from .spin import spin_transform
 __all__ = [
     "FitResult",
     "TruncatedCG",
+    "DampedGaussNewtonDescent",
     "fit_curvature_potential",
     "procrustes_align",
     "shape_distance",
@@ -93,6 +105,87 @@ class TruncatedCG(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return self._cg().assume_full_rank()
+
+
+def _silent(**_):
+    pass
+
+
+class _DescentState(eqx.Module):
+    y: jax.Array
+    f_info: optx.FunctionInfo.ResidualJac
+
+
+def _identity(x):
+    return x
+
+
+class DampedGaussNewtonDescent(optx.AbstractDescent):
+    """Damped Gauss–Newton step ``(JᵀJ + λW) δ = −Jᵀr`` by truncated CG (matrix-free).
+
+    ``W`` (``weight``) is the metric of the damping: vertex areas over their mean, the M_V norm
+    of the change of ρ, so that the step does not depend on how finely a region is meshed.
+    ``precondition`` (``z ↦ G z``, and ``precondition_t``, ``y ↦ Gᵀ y``) optionally runs CG on
+    ``δ = G z``; the damping stays in ρ. (optimistix's ``DampedNewtonDescent`` damps with the
+    identity and has no preconditioner.)
+    """
+
+    weight: jax.Array
+    precondition: object = _identity
+    precondition_t: object = _identity
+    rtol: float = 1e-8
+    max_steps: int = 100
+
+    def init(self, y, f_info_struct):
+        zeros = lambda x: jnp.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x  # noqa: E731
+        return _DescentState(jnp.zeros_like(y), jax.tree.map(zeros, f_info_struct))
+
+    def query(self, y, f_info, state):
+        del state
+        return _DescentState(y, f_info)
+
+    def step(self, step_size, state):
+        f_info = state.f_info
+        tiny = jnp.finfo(step_size.dtype).eps
+        damping = jnp.where(step_size > tiny, 1 / jnp.maximum(step_size, tiny),
+                            jnp.finfo(step_size.dtype).max)
+        jac, jac_t = f_info.jac.mv, f_info.jac.transpose().mv
+        G, Gt = self.precondition, self.precondition_t
+
+        def normal(z):
+            dz = G(z)
+            return Gt(jac_t(jac(dz)) + damping * self.weight * dz)
+
+        op = lx.FunctionLinearOperator(normal, jax.eval_shape(lambda: state.y),
+                                       lx.positive_semidefinite_tag)
+        solver = TruncatedCG(rtol=self.rtol, atol=0.0, max_steps=self.max_steps)
+        z = lx.linear_solve(op, Gt(jac_t(f_info.residual)), solver, throw=False).value
+        return -G(z), optx.RESULTS.successful
+
+
+class _LevenbergMarquardt(optx.AbstractGaussNewton):
+    """Levenberg–Marquardt (damping λ = 1/step size) with a trust-region update for sloppy fits.
+
+    optimistix's ``LevenbergMarquardt`` only relaxes the damping when a step's actual reduction
+    is 99 % of the predicted one. Spin fits are "sloppy" (the singular values of the Jacobian
+    span many decades and the weak directions are curved), so that rarely happens near the
+    solution and the damping freezes. Here it is divided by ``grow`` whenever the ratio exceeds
+    ``good`` and multiplied by 4 when a step is rejected.
+    """
+
+    rtol: float
+    atol: float
+    norm: object
+    descent: optx.AbstractDescent
+    search: optx.ClassicalTrustRegion
+    verbose: object
+
+    def __init__(self, rtol, atol, descent, *, good=0.5, grow=3.0, norm=optx.max_norm):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.descent = descent
+        self.search = optx.ClassicalTrustRegion(high_cutoff=good, low_cutoff=1e-4,
+                                                high_constant=grow, low_constant=0.25)
+        self.verbose = _silent
 
 
 @dataclasses.dataclass
@@ -165,13 +258,47 @@ def _project_off_similarities(dx, points, w):
     return dx - jnp.einsum("a,avk->vk", coeff, b)
 
 
-def _from_rho(mesh: Mesh, rho, mass, kappa: float):
-    """Solve ``M⁻¹(C + κM) u = ρ`` for u (host sparse solve, only for the initial point)."""
-    C = cotan_laplacian(mesh)
-    idx = np.asarray(C.indices)
-    A = sp.csc_matrix((np.asarray(C.data), (idx[:, 0], idx[:, 1])), shape=C.shape)
-    m = np.asarray(mass)
-    return jnp.asarray(spla.spsolve(A + kappa * sp.diags(m), m * np.asarray(rho)))
+def _jacobian_norm(fn, x, iterations: int = 6) -> float:
+    """Largest singular value of the Jacobian of ``fn`` at ``x`` (power iteration on JᵀJ)."""
+    r, jvp = jax.linearize(fn, x)
+    vjp = jax.linear_transpose(jvp, x)
+    # a random start: constants are in the null space of the fit (the "mean" normalisation)
+    v = jnp.asarray(np.random.default_rng(0).standard_normal(x.shape))
+    v = v / jnp.linalg.norm(v)
+    sigma2 = 0.0
+    for _ in range(iterations):
+        w = vjp(jvp(v))[0]
+        sigma2 = float(jnp.linalg.norm(w))
+        if not sigma2 > 0:
+            raise ValueError("the fit's Jacobian is zero at the initial ρ: nothing to fit")
+        v = w / sigma2
+    return float(np.sqrt(sigma2))
+
+
+def _preconditioner(mesh: Mesh, mass, kind):
+    """CG preconditioner ``(G, Gᵀ)`` of the Levenberg–Marquardt steps (``δ = G z``).
+
+    ``"area"``: ``G = mean(m)/m``, the column scaling of ``J`` (a change of ρ at a vertex moves
+    the shape in proportion to its area). ``"laplacian"``: ``G = M⁻¹(C + κM)M^{-1/2}``,
+    κ = 8π/area (the first sphere eigenvalue 2/R²): with ``J ≈ S (C + κM)⁻¹ M`` (shape from ρ
+    through an inverse Laplacian) and M_V-weighted residuals, ``Gᵀ JᵀJ G ≈ I``.
+    """
+    if kind is None:
+        return _identity, _identity
+    if kind == "area":
+        scale = jnp.mean(mass) / mass
+        return (lambda z: scale * z), (lambda y: scale * y)
+    kappa = 8.0 * jnp.pi / jnp.sum(mass)
+    sq = jnp.sqrt(mass / jnp.mean(mass))
+
+    def G(z):
+        u = z / sq
+        return (apply_cotan_laplacian(mesh, u) + kappa * mass * u) / mass
+
+    def Gt(y):
+        return (apply_cotan_laplacian(mesh, y / mass) + kappa * y) / sq
+
+    return G, Gt
 
 
 def _target_scale(target, weights):
@@ -221,7 +348,8 @@ def fit_curvature_potential(
     atol: float = 1e-12,
     max_steps: int = 50,
     cg_max_steps: int = 100,
-    precondition: bool = False,
+    initial_damping: float = 1e-3,
+    precondition: str | None = "area",
     progress=None,
     **spin_options,
 ) -> FitResult:
@@ -239,10 +367,16 @@ def fit_curvature_potential(
         (cotangent Dirichlet energy) and ``size · ‖ρ‖²_{M_V}`` (both relative to the area).
     rtol, atol, max_steps : optimistix termination.
     cg_max_steps : CG iterations per (damped) Gauss–Newton step (truncated CG, :class:`TruncatedCG`).
-    precondition : bool
-        Optimise over u with ρ = M⁻¹(C + κM)u instead of ρ itself, meant to undo the smoothing
-        of the ρ → shape map. Off by default: measured on a 642-vertex sphere it converged more
-        slowly than plain ρ (see the README, "Fitting").
+    initial_damping : float
+        Levenberg–Marquardt's first damping, relative to ``‖J‖²`` at the initial point.
+    precondition : {"area", "laplacian", None}
+        Preconditioner of the CG in each Levenberg–Marquardt step (the damping stays in ρ):
+        ``"area"`` scales ρ at each vertex by mean area / its area (the column scaling of J);
+        ``"laplacian"`` also undoes the smoothing of the ρ → shape map (singular values falling
+        like 1/λ_k over the Laplacian eigenvalues), ``G = M⁻¹(C + κM)M^{-1/2}``. Measured (README,
+        "Fitting"): "laplacian" reaches 1e-6 in 16 steps on a near-uniform 642-vertex sphere,
+        where the others stall near 2e-6; on spot and the Stanford bunny it is slower than
+        "area", which beats None there (spot after 15 steps: 1.9e-5 against 2.7e-5).
     progress : callable ``(evaluation, seconds, loss)``, or True to print to stderr.
     **spin_options : passed to :func:`qsa_jax.spin_transform` (``normalize``, ``tol``, ...).
 
@@ -258,6 +392,8 @@ def fit_curvature_potential(
     """
     if solver not in _SOLVERS:
         raise ValueError(f"solver must be one of {_SOLVERS}, not {solver!r}")
+    if precondition not in ("area", "laplacian", None):
+        raise ValueError(f"precondition must be 'area', 'laplacian' or None, not {precondition!r}")
     require_sphere(source, "fitting a curvature potential")
     target = _as_target(source, target)
     if isinstance(init, str):
@@ -318,25 +454,28 @@ def fit_curvature_potential(
         jax.debug.callback(record, loss)
         return loss
 
-    # Preconditioned unknowns: ρ = M⁻¹(C + κM) u. The shape responds to ρ like Δ⁻¹ (one
-    # derivative from the Dirac equation, one from integrating the edges), so in u the
-    # Gauss–Newton system is far better conditioned than in ρ (high frequencies are no longer
-    # crushed); κ = 8π/area is the first sphere eigenvalue 2/R².
     mass = vertex_areas(source)
-    kappa = 8.0 * jnp.pi / area
-    to_rho = lambda u: (apply_cotan_laplacian(source, u) + kappa * mass * u) / mass  # noqa: E731
-    u0 = _from_rho(source, rho0, mass, float(kappa)) if precondition else rho0
-    param = to_rho if precondition else (lambda u: u)  # noqa: E731
     if solver == "bfgs":
-        sol = optx.minimise(lambda u, a: loss_logged(param(u), a), optx.BFGS(rtol=rtol, atol=atol),
-                            u0, max_steps=max_steps, throw=False)
+        sol = optx.minimise(loss_logged, optx.BFGS(rtol=rtol, atol=atol), rho0,
+                            max_steps=max_steps, throw=False)
     else:
         linear = lx.Normal(TruncatedCG(rtol=1e-8, atol=1e-14, max_steps=cg_max_steps))
-        cls = optx.LevenbergMarquardt if solver == "levenberg_marquardt" else optx.GaussNewton
-        sol = optx.least_squares(lambda u, a: residual_logged(param(u), a),
-                                 cls(rtol=rtol, atol=atol, linear_solver=linear),
-                                 u0, max_steps=max_steps, throw=False)
-    rho = param(sol.value)
+        if solver == "levenberg_marquardt":
+            # optimistix starts from the damping λ = 1; scale the residual so that this is
+            # `initial_damping` ‖J‖² (the Jacobian is ~1e-2 here: λ = 1 meant ~20 wasted steps)
+            alpha = np.sqrt(1.0 / initial_damping) / _jacobian_norm(lambda u: residual(u, None), rho0)
+            G, Gt = _preconditioner(source, mass, precondition)
+            descent = DampedGaussNewtonDescent(mass / jnp.mean(mass), G, Gt, max_steps=cg_max_steps)
+            opt = _LevenbergMarquardt(rtol, atol, descent)
+        else:
+            alpha = 1.0
+            opt = optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=linear)
+
+        def scaled(u, a):
+            return alpha * residual_logged(u, a)
+
+        sol = optx.least_squares(scaled, opt, rho0, max_steps=max_steps, throw=False)
+    rho = sol.value
     final = spin_transform(source, rho, **spin_options)
     r = residual(rho, None)
     aligned, _ = procrustes_align(final.vertices, y, weights)

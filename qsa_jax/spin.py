@@ -206,12 +206,12 @@ def _assemble(mesh, rho, rho_on, normalize):
     return rho, spin_matrix_blocks(mesh, rho, rho_on)
 
 
-def _eigen(mesh, values, generalized, tol, max_iter, backend):
+def _eigen(mesh, values, generalized, tol, max_iter, backend, warm_start):
     mass = vertex_areas(mesh)
     eig_mass = mass if generalized else jnp.ones_like(mass)
     lam, gamma, info = linalg.smallest_eigenpair(
         vertex_pattern(mesh.topology), values, eig_mass, tol=tol, max_iter=max_iter,
-        backend=backend)
+        backend=backend, warm_start=warm_start)
     return canonical_eigenvector(eig_mass, lam), gamma, info
 
 
@@ -227,10 +227,11 @@ def _poisson(mesh, rhs, backend):
 
 
 def _pipeline(mesh, rho, *, rho_on, normalize, generalized, placement, tol, max_iter, backend,
-              stage=lambda name, f: f):
+              warm_start, stage=lambda name, f: f):
     """The spin transformation; ``stage(name, f)`` may wrap each stage (for timing)."""
     rho, values = stage("assemble", _assemble)(mesh, rho, rho_on, normalize)
-    lam, gamma, info = stage("eigen", _eigen)(mesh, values, generalized, tol, max_iter, backend)
+    lam, gamma, info = stage("eigen", _eigen)(mesh, values, generalized, tol, max_iter, backend,
+                                                warm_start)
     new_edges, rhs = stage("edges", _edges)(mesh, lam)
     raw = stage("poisson", _poisson)(mesh, rhs, backend)
     return SpinResult(
@@ -245,7 +246,8 @@ def _pipeline(mesh, rho, *, rho_on, normalize, generalized, placement, tol, max_
     )
 
 
-_OPTIONS = ("rho_on", "normalize", "generalized", "placement", "tol", "max_iter", "backend")
+_OPTIONS = ("rho_on", "normalize", "generalized", "placement", "tol", "max_iter", "backend",
+            "warm_start")
 _spin_jit = jax.jit(_pipeline, static_argnames=_OPTIONS + ("stage",))
 
 
@@ -266,6 +268,7 @@ def spin_transform(
     tol: float = 1e-10,
     max_iter: int = 200,
     backend: str | None = None,
+    warm_start: bool = True,
     progress=None,
 ) -> SpinResult:
     """Spin-transform a closed genus-0 mesh by a curvature potential ρ (Ch. 3.2, Sec. 4.5–4.6).
@@ -287,6 +290,11 @@ def spin_transform(
         Eigensolver relative residual tolerance and iteration cap; non-convergence raises
         :class:`qsa_jax.linalg.ConvergenceError`.
     backend : factorisation back end for :mod:`qsa_jax.linalg` (default: best available).
+    warm_start : bool
+        Let the eigensolver start from the previous eigenvector (and precondition with the
+        previous factor) when ρ is close to the last one, e.g. in an optimisation. Results then
+        agree to ``tol`` but depend on the call history at that level; ``False`` makes every
+        call independent of it (see :func:`qsa_jax.linalg.smallest_eigenpair`).
     progress : callable ``(stage: str, seconds: float)``, optional
         If given, the stages run one after another (not as one compiled program) and each
         reports its wall time: ``assemble``, ``eigen``, ``edges``, ``poisson``, ``place``.
@@ -318,7 +326,8 @@ def spin_transform(
         require_sphere(mesh, "a spin transformation")
     rho = check_rho(mesh, rho, rho_on)
     options = dict(rho_on=rho_on, normalize=normalize, generalized=generalized,
-                   placement=placement, tol=float(tol), max_iter=int(max_iter), backend=backend)
+                   placement=placement, tol=float(tol), max_iter=int(max_iter), backend=backend,
+                   warm_start=bool(warm_start))
     if progress is None:
         return _spin_jit(mesh, rho, **options)
     def stage(name, f):

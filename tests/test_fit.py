@@ -106,27 +106,64 @@ def test_half_density_initial_guess_is_eq_3_6(bumpy):
 
 
 def test_round_trip_on_a_sphere_like_mesh(bumpy):
-    """ρ_true → target = spin(source, ρ_true) → fit, 642 vertices (fast enough for CI)."""
+    """ρ_true → target = spin(source, ρ_true) → fit, 642 vertices: the issue's 1e-6 goal."""
     rho_true = 2 * np.sin(2 * bumpy.vertices[:, 0]) * np.cos(3 * bumpy.vertices[:, 1]) + bumpy.vertices[:, 2]
     target = spin_transform(bumpy, np.asarray(rho_true))
-    fit = fit_curvature_potential(bumpy, target.mesh, max_steps=30)
+    fit = fit_curvature_potential(bumpy, target.mesh, max_steps=18, cg_max_steps=60,
+                                  precondition="laplacian")
     rho_ref = np.asarray(target.rho)
     rel = np.sqrt(np.mean((fit.rho - rho_ref) ** 2) / np.mean(rho_ref**2))
     print(f"bumpy sphere round trip: {fit.steps} steps, distance {fit.distance:.2e}, "
           f"relative RMS error of ρ {rel:.2e}")
-    # measured: 1.0e-5 after 30 steps; the 1e-6 goal of the issue is not reached in CI time
-    assert fit.distance <= 3e-5
-    assert rel < 0.5
+    assert fit.distance <= 1e-6  # measured 9.6e-7 after 16 steps
+    assert rel < 0.1
 
 
-def test_round_trip_on_a_real_mesh_decreases_the_distance():
-    """On spot (2.9k V) a few LM steps from Eq. 3.6 cut the distance (40 steps: 2.4e-5)."""
+def test_round_trip_on_a_real_mesh():
+    """spot (2.9k V): eight LM steps from Eq. 3.6 take the distance from 5.6e-2 to ≈ 5e-5."""
     source = _unit(shared_mesh("crane_spot.obj"))
     target = spin_transform(source, _smooth_rho(source, 1.5))
-    fit = fit_curvature_potential(source, target.mesh, max_steps=8)  # measured: 0.056 → 0.020
+    fit = fit_curvature_potential(source, target.mesh, max_steps=8)
     start = np.sqrt(2 * fit.history[0][2])
     print(f"spot: distance {start:.2e} → {fit.distance:.2e} in {fit.steps} steps")
-    assert fit.distance < 0.5 * start
+    assert start > 0.05
+    assert fit.distance < 2e-4
+
+
+def test_damped_gauss_newton_step_matches_a_dense_solve():
+    """One step of the matrix-free descent against (JᵀJ + λW)⁻¹Jᵀr computed densely."""
+    import jax.numpy as jnp
+    import lineax as lx
+    import optimistix as optx
+
+    from qsa_jax.fit import DampedGaussNewtonDescent
+
+    rng = np.random.default_rng(3)
+    J = rng.standard_normal((30, 12)) * np.logspace(0, -3, 12)  # sloppy columns
+    r = rng.standard_normal(30)
+    weight = rng.uniform(0.5, 2.0, 12)
+    G = np.diag(rng.uniform(0.5, 2.0, 12)) + 0.1 * rng.standard_normal((12, 12))
+    info = optx.FunctionInfo.ResidualJac(jnp.asarray(r), lx.MatrixLinearOperator(jnp.asarray(J)))
+    for precondition in (False, True):
+        extra = dict(precondition=lambda z: jnp.asarray(G) @ z,
+                     precondition_t=lambda y: jnp.asarray(G).T @ y) if precondition else {}
+        descent = DampedGaussNewtonDescent(jnp.asarray(weight), rtol=1e-14, max_steps=200, **extra)
+        state = descent.query(jnp.zeros(12), info, None)
+        step, _ = descent.step(jnp.asarray(0.5), state)  # damping λ = 2
+        dense = -np.linalg.solve(J.T @ J + 2.0 * np.diag(weight), J.T @ r)
+        np.testing.assert_allclose(np.asarray(step), dense, rtol=1e-8, atol=1e-12)
+
+
+def test_jacobian_norm_is_the_largest_singular_value():
+    import jax.numpy as jnp
+
+    from qsa_jax.fit import _jacobian_norm
+
+    rng = np.random.default_rng(4)
+    A = rng.standard_normal((40, 15))
+    A[:, 0] *= 10  # a clear gap, so that six power iterations suffice
+    est = _jacobian_norm(lambda x: jnp.tanh(jnp.asarray(A) @ x), jnp.zeros(15), iterations=30)
+    np.testing.assert_allclose(est, np.linalg.svd(A, compute_uv=False)[0], rtol=1e-8)
 
 
 def test_fit_reports_an_honest_loss_on_noisy_targets(bumpy):
@@ -187,6 +224,8 @@ def test_fit_input_errors(bumpy):
         fit_curvature_potential(bumpy, np.zeros((5, 3)))
     with pytest.raises(ValueError, match="solver"):
         fit_curvature_potential(bumpy, bumpy, solver="adam")
+    with pytest.raises(ValueError, match="precondition"):
+        fit_curvature_potential(bumpy, bumpy, precondition="jacobi")
     opened = Mesh(bumpy.vertices, bumpy.faces[1:])
     with pytest.raises(MeshError, match="boundary"):
         fit_curvature_potential(opened, opened)

@@ -279,6 +279,19 @@ def test_staged_path_equals_compiled_path():
     assert err <= 1e-13
 
 
+def test_warm_start_option():
+    """Nearby ρ: warm-started by default; ``warm_start=False`` starts cold; both match the dense reference."""
+    V, F, mesh = _ico(3, 0.05, 8)
+    rho = 2.0 * smooth_field(V, seed=9)
+    spin_transform(mesh, rho)
+    for warm in (True, False):
+        linalg.reset_counters()
+        nearby = rho * (1 + 1e-6 * (2 + warm))  # a new value each time (no result-cache hit)
+        out = spin_transform(mesh, nearby, warm_start=warm)
+        assert linalg.counters()["warm_starts"] == int(warm)
+        _compare_dense(V, F, out, ds.spin_transform(V, F, nearby), f"warm_start={warm}")
+
+
 # -- 4. published test case ---------------------------------------------------------------------
 
 

@@ -27,6 +27,12 @@ Residual (dimensionless)::
 
     res = ||E lam - gamma M lam||_{M^-1} / (||lam||_M max(|gamma|, 1 / sum(m)))
 
+The iteration stops on this residual computed from its stored products ``E V`` (a backward
+error); the residual reported is the larger of that and the residual of a fresh product
+``E lam``.  On very fine meshes the fresh one has a float64 floor of about
+``eps |E| / gamma`` that no vector can beat (≈ 1.3e-10 on the 134k-vertex Igea): the
+reported residual can then exceed ``tol`` slightly although the iteration converged.
+
 Host-side memory (host back ends; :func:`clear_cache` forgets it): an identical
 call (same problem, values, mass, x0) returns the stored result without
 iterating.  With ``"lanczos"`` and ``warm_start=True`` (default), a call on the
@@ -97,7 +103,7 @@ from jaxtyping import Array, Float, Int
 from ._backends import get_backend
 from ._blas import limited
 from ._cache import CACHE, COUNTERS, EIGEN, LOCK, value_digest
-from ._iterative import combine, hdot, inverse_iteration, lanczos, lobpcg, pcg
+from ._iterative import combine, hdot, inverse_iteration, lanczos, lobpcg, pcg, relative_residual
 from ._jaxutil import check_on_fail, device_check, host_call, host_fail, require_x64
 from ._linear import SymmetricOp, apply_symmetric
 from ._operators import coo_diagonal, coo_matvec
@@ -307,6 +313,11 @@ def _run(problem: _EigenProblem, ops: _Ops, y0, xp, full: bool = False):
         ops.matvec, ops.mvec, ops.precond, y0,
         tol=problem.tol, max_iter=problem.max_iter, floor=ops.floor, xp=xp,
     )
+    # The iteration's residual uses stored products E V (a backward error, which can fall below
+    # the float64 floor of evaluating E lam, ~eps |E| / gamma); report that of a fresh product.
+    y = res.vector[:, None]
+    _, fresh = relative_residual(y, ops.matvec(y), res.value, ops.mvec, ops.floor, xp)
+    res = res._replace(residual=xp.maximum(fresh[0], res.residual))
     lam = complex_to_quaternion(res.vector)
     # Gauge: make sum_i m_i lam_i a positive real; irrelevant for invariant losses.
     mass = ops.mvec[0::2]
