@@ -15,8 +15,8 @@ Solvers (all optimistix, matrix-free):
   solves; never a Jacobian matrix) and a trust-region update tuned for sloppy problems
   (:class:`_LevenbergMarquardt`). The first damping is set relative to ‖J‖² (power iteration).
   Dense QR, optimistix's default, needs (3V × V) memory and does not scale.
-* ``"gauss_newton"``: optimistix ``GaussNewton`` with ``lineax.Normal`` of truncated CG (full
-  steps: measured to diverge from the Eq. 3.6 start; kept for comparison).
+* ``"gauss_newton"``: optimistix ``GaussNewton`` with ``lineax.Normal`` of truncated CG: full
+  steps without safeguard (measured: diverges on a bumpy sphere, converges on wolf0).
 * ``"bfgs"``: quasi-Newton on the scalar loss (reverse mode).
 
 The fit is *sloppy*: the singular values of the ρ → shape Jacobian fall like 1/λ_k² over the
@@ -375,8 +375,9 @@ def fit_curvature_potential(
         ``"laplacian"`` also undoes the smoothing of the ρ → shape map (singular values falling
         like 1/λ_k over the Laplacian eigenvalues), ``G = M⁻¹(C + κM)M^{-1/2}``. Measured (README,
         "Fitting"): "laplacian" reaches 1e-6 in 16 steps on a near-uniform 642-vertex sphere,
-        where the others stall near 2e-6; on spot and the Stanford bunny it is slower than
-        "area", which beats None there (spot after 15 steps: 1.9e-5 against 2.7e-5).
+        where the others stall near 2e-6; on spot and the Stanford bunny it is far slower than
+        no preconditioner (bunny after 20 steps: 3.8e-4 against 2.7e-5). "area" beats None on
+        spot (after 15 steps: 1.9e-5 against 2.7e-5) and equals it on uniform meshes.
     progress : callable ``(evaluation, seconds, loss)``, or True to print to stderr.
     **spin_options : passed to :func:`qsa_jax.spin_transform` (``normalize``, ``tol``, ...).
 
