@@ -2,12 +2,13 @@
 
 Round trips on shared meshes (wolf0, 4.3k vertices; blub, 7.1k): a target is made by
 ``spin_transform(source, ρ_true)`` with a smooth ρ_true, and each solver fits it from the
-Eq. 3.6 initial guess. The first-order baseline, measured in the same run, is optax Adam on the
+Eq. 3.6 initial guess: Newton's method on (ρ, λ) jointly (``newton=True``, the default path),
+and the optimistix least-squares solvers alone (``newton=False``). The first-order baseline, measured in the same run, is optax Adam on the
 same loss (learning rate tuned on the smaller mesh). Reported per solver: steps, loss
 evaluations, wall time, the distance reached, and the wall time to reach each of the
 milestones 1e-2 … 1e-6 (from the loss history; "—" if never reached), with the ratio to
-Adam's time for the same milestone. Each solver has a step budget (LM 20, GN 8, BFGS 60
-evaluations; Adam a time budget), so the table compares the speed of the descent, not who
+Adam's time for the same milestone. Each solver has a step budget (Newton 20, LM 20, GN 8,
+BFGS 60 evaluations; Adam a time budget), so the table compares the speed of the descent, not who
 was given more time.
 
 Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
@@ -28,7 +29,7 @@ import numpy as np
 import optax
 
 import qsa_jax as qsa
-from qsa_jax.fit import half_density_potential, procrustes_align, shape_distance
+from qsa_jax.fit import _joint_newton, half_density_potential, procrustes_align, shape_distance
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("QSA_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -82,7 +83,7 @@ def adam(source, target, tol, budget_s, lr):
 
 
 MILESTONES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
-STEPS = {"levenberg_marquardt": 20, "gauss_newton": 8, "bfgs": 60}
+STEPS = {"newton": 20, "levenberg_marquardt": 20, "gauss_newton": 8, "bfgs": 60}
 
 
 def milestones(history):
@@ -95,9 +96,10 @@ def milestones(history):
 
 
 def run_solver(source, target, solver, tol, max_steps):
+    options = dict(newton=True) if solver == "newton" else dict(solver=solver, newton=False)
     start = time.perf_counter()
-    fit = qsa.fit_curvature_potential(source, target, solver=solver, max_steps=max_steps,
-                                      rtol=tol * 1e-2, atol=tol * 1e-4)
+    fit = qsa.fit_curvature_potential(source, target, max_steps=max_steps,
+                                      rtol=tol * 1e-2, atol=tol * 1e-4, **options)
     seconds = time.perf_counter() - start
     return dict(solver=solver, steps=fit.steps, evaluations=len(fit.history), seconds=seconds,
                 distance=fit.distance, reached=fit.distance <= tol, converged=fit.converged,
@@ -123,6 +125,7 @@ def main():
         print(f"\n{name}: V={source.n_vertices}, F={source.n_faces}")
         # warm the compilation caches so that every solver is timed without jit compile
         qsa.spin_transform(source, np.zeros(source.n_vertices)).vertices.block_until_ready()
+        _joint_newton(source, target.vertices, np.zeros(source.n_vertices), max_steps=1)
         rows = [adam(source, target, args.tol, args.adam_budget * scale, lr=0.05)]
         for solver, steps in STEPS.items():
             rows.append(run_solver(source, target, solver, args.tol, max(2, int(steps * scale))))

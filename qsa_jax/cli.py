@@ -209,9 +209,12 @@ def cmd_fit(args):
     out_mesh = _output_path(args.out_mesh, inputs, args.overwrite) if args.out_mesh else None
     png = _output_path(args.png, inputs, args.overwrite) if args.png else None
     source, target = _load(args.source), _load(args.target)
-    _log(f"fitting rho with {args.solver} (max {args.max_steps} steps)")
+    method = args.solver if args.no_newton else f"Newton on (rho, lambda), then {args.solver}"
+    _log(f"fitting rho: {method} (max {args.max_steps} steps)")
     fit = fit_curvature_potential(
         source, target, solver=args.solver, max_steps=args.max_steps, smoothness=args.smoothness,
+        precondition=None if args.precondition == "none" else args.precondition,
+        newton=False if args.no_newton else None,
         progress=lambda k, s, loss: _log(f"evaluation {k:3d}: loss {loss:.6e}"))
     np.savetxt(out, fit.rho, fmt="%.17g")
     print(f"{fit.solver}: {fit.steps} steps, {'converged' if fit.converged else 'NOT converged'}; "
@@ -304,6 +307,10 @@ def _parser() -> argparse.ArgumentParser:
                    choices=("levenberg_marquardt", "gauss_newton", "bfgs"))
     c.add_argument("--max-steps", type=int, default=30)
     c.add_argument("--smoothness", type=float, default=0.0)
+    c.add_argument("--precondition", default="area", choices=("area", "laplacian", "none"),
+                   help="CG preconditioner of the Levenberg-Marquardt steps")
+    c.add_argument("--no-newton", action="store_true",
+                   help="skip Newton's method on (rho, lambda) and use --solver alone")
     c.add_argument("--overwrite", action="store_true")
 
     c = command("aiap", cmd_aiap, "as-isometric-as-possible spin transformation (Ch. 7)")

@@ -7,7 +7,17 @@ target's radius. The alignment is re-solved at every evaluation and held fixed u
 differentiation: by the envelope theorem the loss gradient is still exact, and no SVD is
 differentiated (its derivative blows up on near-symmetric shapes).
 
-Solvers (all optimistix, matrix-free):
+First, where the target is a spin transformation of the source, Newton's method on ρ and the
+spinor λ *jointly* (:func:`_joint_newton`) solves the local equations ``C y = b(λ)`` (the
+Poisson problem, Eq. 4.8, with the target in it) and ``E(ρ) λ = γ M_V λ`` (Eq. 4.4): a sparse
+Jacobian from coloured JVPs (:mod:`qsa_jax._sparse_jacobian`), a sparse Cholesky solve per
+step (CHOLMOD through :func:`qsa_jax.linalg.solve`), quadratic convergence: 4–8 steps to a
+distance ≤ 1e-11 on spot, wolf0, blub and the Stanford bunny, ρ recovered to 1e-9. It is
+host-side code rather than an optimistix solver because it needs a factorisation of a sparse
+matrix, where optimistix descents only see operator products. When the joint residual stalls
+(noise, a target outside the source's conformal class) a least-squares solver continues:
+
+Least-squares solvers (all optimistix, matrix-free):
 
 * ``"levenberg_marquardt"`` (default): an optimistix ``AbstractGaussNewton`` built from
   :class:`DampedGaussNewtonDescent` (each damped step by truncated CG on Jacobian–vector
@@ -19,19 +29,21 @@ Solvers (all optimistix, matrix-free):
   steps without safeguard (measured: diverges on a bumpy sphere, converges on wolf0).
 * ``"bfgs"``: quasi-Newton on the scalar loss (reverse mode).
 
-The fit is *sloppy*: the singular values of the ρ → shape Jacobian fall like 1/λ_k² over the
-Laplacian eigenvalues λ_k, and faster at the mesh scale (measured on a 642-vertex sphere:
-σ_1 = 3.7e-2, σ_600 = 1.1e-6, then the constant's 3e-14). The smooth part of ρ is found in a
-few steps; mesh-scale components of ρ move the shape by less than 1e-6 and are recovered
-slowly, so the last decade of the distance costs most of the steps.
+The reduced problem ρ ↦ shape is *sloppy*: its Jacobian's singular values span seven decades
+on spot (2.1e-2 … 6.4e-10, then the constant's 8e-14), and the directions that move the shape
+least are curved. Least squares finds the smooth part of ρ in a few steps and then creeps:
+after 20 Levenberg–Marquardt steps on spot the distance left (1.2e-5) lies entirely beyond
+the first 300 singular directions, where a full Gauss–Newton step leaves the linear regime
+(predicted 3.7e-7, actual 7.6e-5). The joint formulation has none of this: it is local and
+polynomial in (ρ, λ).
 
 :func:`recover_curvature_potential` solves the inverse problem of Sec. 7.3 on the sparsity
 pattern only (O(V) residuals, not the thesis' (4V)² dense equations): an initial guess from
 the part of ``E`` that is linear in ρ, then Levenberg–Marquardt with autodiff Jacobians.
 
-What is not identifiable from a shape: a constant added to ρ (absorbed by the eigenvalue,
-and removed by the ``"mean"`` normalisation) exactly; mesh-scale oscillations of ρ in
-practice (above) — see the README, "Identifiability".
+What is not identifiable from a shape: a constant added to ρ, which the ``"mean"``
+normalisation removes. Everything else is (Newton recovers ρ_true to 1e-9 on real meshes),
+though the least-squares solvers recover the mesh-scale part slowly (README, "Identifiability").
 """
 
 from __future__ import annotations
@@ -56,8 +68,11 @@ from .geometry import (
     mean_curvature_half_density,
     vertex_areas,
 )
+from . import linalg
+from . import quaternion as quat
+from ._sparse_jacobian import VertexLocalJacobian
 from .mesh import Mesh, MeshError, require_sphere
-from .spin import spin_transform
+from .spin import poisson_rhs, spin_transform, transform_edges
 
 __all__ = [
     "FitResult",
@@ -202,7 +217,9 @@ class FitResult:
     steps : solver steps taken.
     converged : whether the solver stopped on its tolerance.
     history : list of ``(evaluation, seconds, loss)`` for every loss evaluation.
-    solver : name of the solver.
+    solver : name of the solver: ``"newton"``, ``"newton+<solver>"`` when Newton stalled and
+        the least-squares solver went on, or the solver alone (``newton=False``).
+    newton_residuals : relative joint residual after each Newton step, or None.
     """
 
     rho: np.ndarray
@@ -213,6 +230,7 @@ class FitResult:
     converged: bool
     history: list
     solver: str
+    newton_residuals: list | None = None
 
 
 def procrustes_align(x, y, weights):
@@ -350,6 +368,7 @@ def fit_curvature_potential(
     cg_max_steps: int = 100,
     initial_damping: float = 1e-3,
     precondition: str | None = "area",
+    newton: bool | None = None,
     progress=None,
     **spin_options,
 ) -> FitResult:
@@ -378,6 +397,14 @@ def fit_curvature_potential(
         where the others stall near 2e-6; on spot and the Stanford bunny it is far slower than
         no preconditioner (bunny after 20 steps: 3.8e-4 against 2.7e-5). "area" beats None on
         spot (after 15 steps: 1.9e-5 against 2.7e-5) and equals it on uniform meshes.
+    newton : bool or None
+        First try Newton's method on ρ and the spinor λ jointly (:func:`_joint_newton`): it
+        converges quadratically when the target is a spin transformation of the source
+        (measured: 4–8 steps to a distance ≤ 1e-11 on spot, wolf0, blub and the bunny). If the
+        joint residual stalls (noise, another conformal class), ``solver`` continues from the
+        better of ``init`` and Newton's ρ. ``None`` (default): use it where the joint equations
+        hold, i.e. without regularisers and with the default spin options (vertex ρ, ``"mean"``
+        normalisation, generalised eigenproblem); ``True`` raises elsewhere.
     progress : callable ``(evaluation, seconds, loss)``, or True to print to stderr.
     **spin_options : passed to :func:`qsa_jax.spin_transform` (``normalize``, ``tol``, ...).
 
@@ -395,6 +422,7 @@ def fit_curvature_potential(
         raise ValueError(f"solver must be one of {_SOLVERS}, not {solver!r}")
     if precondition not in ("area", "laplacian", None):
         raise ValueError(f"precondition must be 'area', 'laplacian' or None, not {precondition!r}")
+    newton = _newton_applies(newton, smoothness, size, spin_options)
     require_sphere(source, "fitting a curvature potential")
     target = _as_target(source, target)
     if isinstance(init, str):
@@ -456,6 +484,22 @@ def fit_curvature_potential(
         return loss
 
     mass = vertex_areas(source)
+    newton_residuals, steps, name = None, 0, solver
+    if newton:
+        record(0.5 * jnp.sum(residual(rho0, None)**2))
+        outcome = _joint_newton(source, y, rho0,
+                                on_step=lambda rho: record(0.5 * jnp.sum(residual(rho, None)**2)),
+                                **spin_options)
+        newton_residuals, steps = outcome.residuals, len(outcome.residuals) - 1
+        if outcome.converged or max_steps == 0:
+            return _fit_result(source, outcome.rho, residual, y, weights, steps,
+                               outcome.converged, history, "newton", newton_residuals,
+                               spin_options)
+        name = f"newton+{solver}"
+        # the better start: a stalled Newton iterate can be worse than the initial guess
+        if float(jnp.sum(residual(jnp.asarray(outcome.rho), None)**2)) < float(
+                jnp.sum(residual(rho0, None)**2)):
+            rho0 = jnp.asarray(outcome.rho)
     if solver == "bfgs":
         sol = optx.minimise(loss_logged, optx.BFGS(rtol=rtol, atol=atol), rho0,
                             max_steps=max_steps, throw=False)
@@ -476,20 +520,142 @@ def fit_curvature_potential(
             return alpha * residual_logged(u, a)
 
         sol = optx.least_squares(scaled, opt, rho0, max_steps=max_steps, throw=False)
-    rho = sol.value
+    return _fit_result(source, sol.value, residual, y, weights,
+                       steps + int(sol.stats["num_steps"]), sol.result == optx.RESULTS.successful,
+                       history, name, newton_residuals, spin_options)
+
+
+def _fit_result(source, rho, residual, y, weights, steps, converged, history, solver,
+                newton_residuals, spin_options) -> FitResult:
     final = spin_transform(source, rho, **spin_options)
-    r = residual(rho, None)
+    r = residual(jnp.asarray(rho), None)
     aligned, _ = procrustes_align(final.vertices, y, weights)
     return FitResult(
         rho=np.asarray(final.rho),
         vertices=np.asarray(aligned),
         loss=float(0.5 * jnp.sum(r**2)),
         distance=float(shape_distance(final.vertices, y, weights)),
-        steps=int(sol.stats["num_steps"]),
-        converged=bool(sol.result == optx.RESULTS.successful),
+        steps=int(steps),
+        converged=bool(converged),
         history=history,
         solver=solver,
+        newton_residuals=newton_residuals,
     )
+
+
+def _newton_applies(newton, smoothness, size, spin_options) -> bool:
+    """Whether the joint Newton method is used (see ``newton`` in fit_curvature_potential)."""
+    blockers = [f"{k}={spin_options[k]!r}" for k, default in
+                (("rho_on", "vertex"), ("normalize", "mean"), ("generalized", True))
+                if spin_options.get(k, default) != default]
+    blockers += [f"{k}={v}" for k, v in (("smoothness", smoothness), ("size", size)) if v]
+    if newton and blockers:
+        raise ValueError("newton=True solves the unregularised spin equations with vertex ρ, "
+                         "'mean' normalisation and the generalised eigenproblem; got "
+                         + ", ".join(blockers) + ". Pass newton=False (or None).")
+    return bool(newton if newton is not None else not blockers)
+
+
+# -- joint Newton polish -----------------------------------------------------------------------
+@jax.jit
+def _joint_residual(x, gamma, source: Mesh, rhs_target, mass, scales):
+    """Residuals of the spin transformation as equations in ``x = (ρ, λ)`` (V, 5) and γ.
+
+    Row i: ``[b_i(λ) − (C y)_i, (E(ρ) λ)_i − γ m_i λ_i] / √m_i``, scaled per block. ``b`` is the
+    Poisson right-hand side of the transformed edges (Eqs. 4.6–4.8), ``E`` is Eq. (4.5) on the
+    fixed pattern. Both are local: row i sees the 1-ring of vertex i only.
+    """
+    t = source.topology
+    root = jnp.sqrt(mass)[:, None]
+    rho, lam = x[:, 0], x[:, 1:]
+    shape = (poisson_rhs(source, transform_edges(source, lam)) - rhs_target) / root
+    blocks = spin_matrix_blocks(source, rho)
+    e_lam = jax.ops.segment_sum(quat.multiply(blocks, lam[t.pattern_cols]), t.pattern_rows,
+                                num_segments=t.n_vertices)
+    eigen = (e_lam - gamma * mass[:, None] * lam) / root
+    return jnp.concatenate([scales[0] * shape, scales[1] * eigen], axis=1)
+
+
+@dataclasses.dataclass
+class _NewtonOutcome:
+    rho: np.ndarray
+    residuals: list  # joint residual norm (relative) after each accepted step
+    converged: bool
+
+
+def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
+                  max_steps: int = 20, on_step=None, **spin_options) -> _NewtonOutcome:
+    """Newton's method on ``(ρ, λ, γ)`` jointly ("all at once") for a reachable target.
+
+    The reduced fit ρ ↦ shape is sloppy (its Jacobian spans 7 decades on spot, and the weak
+    directions are curved), so Levenberg–Marquardt creeps below ~1e-5. Written as equations in
+    ρ *and* the spinor λ, the problem is local and polynomial: the target satisfies the Poisson
+    equation ``C y = b(λ)`` (Eqs. 4.6–4.8; λ's free scale and rotation absorb the similarity)
+    and λ is an eigenvector, ``E(ρ) λ = γ M_V λ`` (Eq. 4.4, generalised form). Its Jacobian is
+    sparse (coloured JVPs, :class:`VertexLocalJacobian`), and damped Gauss–Newton with a sparse
+    Cholesky solve converges quadratically. The row ``Σ m ρ = 0`` (the ``"mean"``
+    normalisation) is added by Sherman–Morrison. A target that no spin transformation reaches
+    leaves a residual: the iteration stops when it stalls and reports ``converged=False``.
+    ``spin_options`` (tolerance, back end, placement) go to the spin transformation of the start.
+    The normal equations are always factored on the host (CHOLMOD): they are too ill-conditioned
+    for the matrix-free ``backend="jax"``.
+    """
+    start = spin_transform(source, rho, **spin_options)
+    mass = vertex_areas(source)
+    aligned, _ = procrustes_align(jnp.asarray(target_vertices), start.vertices, mass)
+    rhs_target = apply_cotan_laplacian(source, aligned)
+    b = poisson_rhs(source, transform_edges(source, start.lam))
+    lam = start.lam * jnp.sqrt(jnp.vdot(b, rhs_target) / jnp.vdot(b, b))
+    t = source.topology
+    root = jnp.sqrt(mass)[:, None]
+    diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
+    e_diag = spin_matrix_blocks(source, start.rho)[diagonal, 0]  # real: E is Hermitian
+    scales = (1.0 / jnp.linalg.norm(rhs_target / root),
+              1.0 / jnp.linalg.norm(e_diag[:, None] * lam / root))
+    scales = jnp.stack(scales)
+    adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
+    jacobian = VertexLocalJacobian(_joint_residual, adjacency, 5)
+    args = (source, rhs_target, mass, scales)
+    V = source.n_vertices
+    mean_row = np.zeros(5 * V + 1)
+    mean_row[0:5 * V:5] = np.asarray(mass / jnp.sum(mass))
+    x = np.concatenate([np.column_stack([start.rho, lam]).reshape(-1), [float(start.eigenvalue)]])
+
+    def residual(x):
+        r = _joint_residual(jnp.asarray(x[:-1].reshape(V, 5)), x[-1], *args)
+        return np.concatenate([np.asarray(r).reshape(-1), [mean_row @ x]])
+
+    current = np.linalg.norm(residual(x))
+    residuals, mu, pattern, slow = [current], 1e-8, None, 0
+    for _ in range(max_steps):
+        if current < tol or slow >= 3:
+            break
+        value, jac = jacobian(jnp.asarray(x[:-1].reshape(V, 5)), x[-1], *args)
+        d_gamma = np.zeros((V, 7))
+        d_gamma[:, 3:] = -np.asarray(scales[1] * root * x[:-1].reshape(V, 5)[:, 1:])
+        J = sp.hstack([jac, sp.csr_matrix(d_gamma.reshape(-1, 1))]).tocsr()
+        g = J.T @ np.asarray(value).reshape(-1) + mean_row * (mean_row @ x)
+        normal = (J.T @ J).tocoo()
+        if pattern is None or not (np.array_equal(pattern.rows, normal.row)
+                                   and np.array_equal(pattern.cols, normal.col)):
+            pattern = linalg.SparsePattern(normal.row, normal.col, normal.shape)
+            on_diagonal = normal.row == normal.col
+        while True:
+            damped = normal.data + mu * on_diagonal * normal.data
+            u, dz = np.asarray(linalg.solve(pattern, damped, np.column_stack([mean_row, g]))).T
+            step = -(dz - u * (mean_row @ dz) / (1.0 + mean_row @ u))
+            trial = np.linalg.norm(residual(x + step))
+            if trial < current:
+                slow = slow + 1 if trial > 0.5 * current else 0
+                x, current, mu = x + step, trial, max(mu / 10, 1e-12)
+                break
+            mu *= 10
+            if mu > 1e6:
+                return _NewtonOutcome(x[0:5 * V:5], residuals, False)
+        residuals.append(current)
+        if on_step:
+            on_step(jnp.asarray(x[0:5 * V:5]))
+    return _NewtonOutcome(x[0:5 * V:5], residuals, bool(current < tol))
 
 
 # -- inverse problem (Sec. 7.3) ----------------------------------------------------------------

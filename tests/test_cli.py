@@ -116,3 +116,37 @@ def test_demo_console_script(tmp_path):
     spun = load_mesh(tmp_path / "demo_spin.obj")
     assert spun.n_vertices == 642
     assert (tmp_path / "demo_spin.png").stat().st_size > 10_000
+
+
+def test_fit_round_trip_from_files(sphere_file, tmp_path, capsys):
+    """``qsa fit``: ρ from two mesh files, against the ρ that made the target."""
+    from qsa_jax.spin import spin_transform
+
+    target = tmp_path / "target.obj"
+    expr = "sin(2*x)*cos(3*y) + 0.5*z"
+    assert main(["spin", str(sphere_file), "--rho", expr, "-o", str(target)]) == 0
+    digests = _digest(sphere_file), _digest(target)
+    capsys.readouterr()
+    rho_out, mesh_out = tmp_path / "rho.txt", tmp_path / "fitted.obj"
+    assert main(["fit", str(sphere_file), str(target), "-o", str(rho_out),
+                 "--out-mesh", str(mesh_out)]) == 0
+    captured = capsys.readouterr()
+    assert "evaluation" in captured.err  # per-step progress
+    summary = captured.out.strip().splitlines()[-1]
+    distance = float(summary.split("distance to target ")[1].split()[0])
+    print(summary)
+    assert summary.startswith("newton:") and distance < 1e-6
+    mesh = load_mesh(sphere_file)
+    rho_true = spin_transform(mesh, evaluate_expression(expr, np.asarray(mesh.vertices))).rho
+    np.testing.assert_allclose(np.loadtxt(rho_out), np.asarray(rho_true), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(load_mesh(mesh_out).vertices),
+                               np.asarray(load_mesh(target).vertices), atol=1e-6)
+    assert (_digest(sphere_file), _digest(target)) == digests
+    # a different connectivity: one error line, status 2, and no output file
+    other = tmp_path / "other.obj"
+    s = trimesh.creation.icosphere(2)
+    save_mesh(other, Mesh(s.vertices, s.faces))
+    assert main(["fit", str(sphere_file), str(other), "-o", str(tmp_path / "r2.txt")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("qsa fit: error:") and "same connectivity" in err[-1]
+    assert not (tmp_path / "r2.txt").exists()

@@ -105,12 +105,12 @@ def test_half_density_initial_guess_is_eq_3_6(bumpy):
     assert corr > 0.99
 
 
-def test_round_trip_on_a_sphere_like_mesh(bumpy):
-    """ρ_true → target = spin(source, ρ_true) → fit, 642 vertices: the issue's 1e-6 goal."""
+def test_levenberg_marquardt_round_trip_on_a_sphere_like_mesh(bumpy):
+    """ρ_true → target = spin(source, ρ_true) → fit by LM alone (no Newton), 642 vertices."""
     rho_true = 2 * np.sin(2 * bumpy.vertices[:, 0]) * np.cos(3 * bumpy.vertices[:, 1]) + bumpy.vertices[:, 2]
     target = spin_transform(bumpy, np.asarray(rho_true))
     fit = fit_curvature_potential(bumpy, target.mesh, max_steps=18, cg_max_steps=60,
-                                  precondition="laplacian")
+                                  precondition="laplacian", newton=False)
     rho_ref = np.asarray(target.rho)
     rel = np.sqrt(np.mean((fit.rho - rho_ref) ** 2) / np.mean(rho_ref**2))
     print(f"bumpy sphere round trip: {fit.steps} steps, distance {fit.distance:.2e}, "
@@ -119,11 +119,32 @@ def test_round_trip_on_a_sphere_like_mesh(bumpy):
     assert rel < 0.1
 
 
-def test_round_trip_on_a_real_mesh():
+@pytest.mark.parametrize("name", ["crane_spot.obj", "tosca_wolf0.off"])
+def test_round_trip_on_real_meshes(name):
+    """ρ_true → target = spin(source, ρ_true) → fit (Newton on ρ and λ): shape and ρ recovered."""
+    source = _unit(shared_mesh(name))
+    target = spin_transform(source, _smooth_rho(source, 1.5))
+    # a rotated, shifted and scaled copy: the fit is up to similarity
+    rot = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_matrix()
+    moved = 1.7 * np.asarray(target.vertices) @ rot.T + np.array([0.5, -1.0, 2.0])
+    fit = fit_curvature_potential(source, moved)
+    rho_true = np.asarray(target.rho)  # ρ_true after the "mean" normalisation
+    rho_err = np.abs(fit.rho - rho_true).max() / np.abs(rho_true).max()
+    start = np.sqrt(2 * fit.history[0][2])
+    print(f"{name}: distance {start:.2e} → {fit.distance:.2e} in {fit.steps} {fit.solver} steps, "
+          f"joint residuals {[f'{r:.1e}' for r in fit.newton_residuals]}, "
+          f"max |ρ − ρ_true| / max |ρ_true| = {rho_err:.2e}")
+    assert start > 0.02 and fit.solver == "newton" and fit.converged
+    assert fit.distance <= 1e-6  # measured ≤ 1.2e-12
+    assert rho_err <= 1e-6  # measured ≤ 1e-9: ρ is identifiable up to its mean
+    np.testing.assert_allclose(fit.vertices, moved, atol=1e-6 * np.abs(moved).max())
+
+
+def test_levenberg_marquardt_on_a_real_mesh():
     """spot (2.9k V): eight LM steps from Eq. 3.6 take the distance from 5.6e-2 to ≈ 5e-5."""
     source = _unit(shared_mesh("crane_spot.obj"))
     target = spin_transform(source, _smooth_rho(source, 1.5))
-    fit = fit_curvature_potential(source, target.mesh, max_steps=8)
+    fit = fit_curvature_potential(source, target.mesh, max_steps=8, newton=False)
     start = np.sqrt(2 * fit.history[0][2])
     print(f"spot: distance {start:.2e} → {fit.distance:.2e} in {fit.steps} steps")
     assert start > 0.05
@@ -154,6 +175,49 @@ def test_damped_gauss_newton_step_matches_a_dense_solve():
         np.testing.assert_allclose(np.asarray(step), dense, rtol=1e-8, atol=1e-12)
 
 
+def test_distance2_coloring_separates_two_hop_neighbours(bumpy):
+    import scipy.sparse as sp
+
+    from qsa_jax._sparse_jacobian import distance2_coloring
+
+    t = bumpy.topology
+    adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
+    colors = distance2_coloring(adjacency)
+    # reference: all pairs within two hops, by breadth-first search with scipy
+    hops = sp.csgraph.shortest_path(adjacency, unweighted=True)
+    i, j = np.nonzero((hops > 0) & (hops <= 2))
+    assert np.all(colors[i] != colors[j])
+    print(f"{colors.max() + 1} colours for {len(colors)} vertices")
+    assert colors.max() + 1 <= 40
+
+
+def test_joint_jacobian_matches_dense_autodiff(bumpy):
+    """The coloured sparse Jacobian of the joint Newton equations against dense jax.jacfwd."""
+    import jax
+    import jax.numpy as jnp
+    import scipy.sparse as sp
+
+    from qsa_jax._sparse_jacobian import VertexLocalJacobian
+    from qsa_jax.fit import _joint_residual
+
+    t, V = bumpy.topology, bumpy.n_vertices
+    mass = geometry.vertex_areas(bumpy)
+    rng = np.random.default_rng(5)
+    rhs = jnp.asarray(rng.standard_normal((V, 3)))
+    args = (bumpy, rhs, mass, jnp.array([0.7, 1.3]))
+
+    def fn(z, gamma):
+        return _joint_residual(z, gamma, *args)
+
+    x = jnp.asarray(rng.standard_normal((V, 5)))
+    adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
+    value, J = VertexLocalJacobian(_joint_residual, adjacency, 5)(x, 0.3, *args)
+    dense = np.asarray(jax.jacfwd(lambda z: fn(z, 0.3))(x)).reshape(V * 7, V * 5)
+    direct = np.asarray(fn(x, 0.3))
+    np.testing.assert_allclose(np.asarray(value), direct, atol=1e-13 * np.abs(direct).max())
+    np.testing.assert_allclose(J.toarray(), dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
+
+
 def test_jacobian_norm_is_the_largest_singular_value():
     import jax.numpy as jnp
 
@@ -173,6 +237,9 @@ def test_fit_reports_an_honest_loss_on_noisy_targets(bumpy):
     for sigma in (1e-3, 1e-2):
         noisy = clean + np.random.default_rng(1).standard_normal(clean.shape) * sigma * radius
         fit = fit_curvature_potential(bumpy, noisy, max_steps=12)
+        # Newton on the spin equations stalls (no ρ reaches a noisy shape); LM goes on
+        assert fit.solver == "newton+levenberg_marquardt"
+        assert fit.newton_residuals[-1] > 10 * sigma * 1e-3
         # the reported distance is recomputed from the returned ρ
         recomputed = float(shape_distance(spin_transform(bumpy, fit.rho, normalize="none").vertices,
                                           noisy, geometry.vertex_areas(Mesh(noisy, bumpy.topology))))
@@ -200,7 +267,8 @@ def test_target_outside_the_conformal_class_wolf_poses():
 
 def test_bfgs_option_decreases_the_loss(bumpy):
     target = spin_transform(bumpy, _smooth_rho(bumpy, 1.0)).mesh
-    fit = fit_curvature_potential(bumpy, target, solver="bfgs", init="zero", max_steps=25)
+    fit = fit_curvature_potential(bumpy, target, solver="bfgs", init="zero", max_steps=25,
+                                  newton=False)
     start = float(shape_distance(bumpy.vertices, target.vertices, geometry.vertex_areas(target)))
     print(f"BFGS from ρ = 0: distance {start:.3e} → {fit.distance:.3e} in {fit.steps} steps")
     assert fit.distance < 0.2 * start  # measured 0.326 → 0.041
@@ -226,6 +294,10 @@ def test_fit_input_errors(bumpy):
         fit_curvature_potential(bumpy, bumpy, solver="adam")
     with pytest.raises(ValueError, match="precondition"):
         fit_curvature_potential(bumpy, bumpy, precondition="jacobi")
+    with pytest.raises(ValueError, match="smoothness=0.1"):
+        fit_curvature_potential(bumpy, bumpy, newton=True, smoothness=0.1)
+    with pytest.raises(ValueError, match="normalize='project'"):
+        fit_curvature_potential(bumpy, bumpy, newton=True, normalize="project")
     opened = Mesh(bumpy.vertices, bumpy.faces[1:])
     with pytest.raises(MeshError, match="boundary"):
         fit_curvature_potential(opened, opened)
