@@ -14,8 +14,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/qsa demo
 
+# one worker per core, a test file per worker (module fixtures build once)
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n auto --dist loadfile
 
 docs: $(STAMP)
 	$(VENV)/bin/mkdocs serve
