@@ -30,10 +30,12 @@ Measurements are in ``docs/flow.md``.
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -43,14 +45,16 @@ from ._options import Progress, progress_callback
 from .fit import fit_curvature_potential
 from .geometry import (
     corner_angles,
+    cotan_laplacian_values,
     face_areas,
     face_normals,
     mean_curvature,
     procrustes_align,
     vertex_areas,
 )
-from .linalg import ConvergenceError, FactorizationError
-from .mesh import Mesh, MeshError, require_sphere, signed_volume
+from .linalg import ConvergenceError, FactorizationError, SparsePattern, solve
+from ._closing import closing_constraints, closing_projection
+from .mesh import Mesh, MeshError, require_sphere, require_surface, signed_volume
 from .spin import SpinResult, integrate_lambda, normalize_rho, spin_transform
 
 __all__ = [
@@ -58,6 +62,7 @@ __all__ = [
     "FoldError",
     "FlowPath",
     "SphereResult",
+    "SphereProjection",
     "Encoding",
     "ShapeFamily",
     "willmore_energy",
@@ -65,6 +70,7 @@ __all__ = [
     "willmore_flow",
     "cmc_flow",
     "to_sphere",
+    "sphere_projection",
     "from_sphere",
     "encode",
     "decode",
@@ -119,6 +125,123 @@ def roundness(vertices) -> float:
     return float(np.max(np.abs(np.linalg.norm(x - centre, axis=1) - radius)) / radius)
 
 
+class SphereProjection(eqx.Module):
+    """Output of :func:`sphere_projection`.
+
+    Attributes
+    ----------
+    vertices : (V, 3) on the sphere ``|x − centre| = radius`` (to rounding).
+    centre, radius : the sphere (the input's best fit unless given).
+    energy : ``(y − x)ᵀ C (y − x)`` of the result y, relative to ``xᵀ C x`` (the Dirichlet
+        energy of the displacement; 0 when the input was already on the sphere).
+    steps : Gauss–Newton steps.
+    converged : the last tangential update was below ``tol`` × radius.
+    """
+
+    vertices: Float[Array, "V 3"]
+    centre: Float[Array, " 3"]
+    radius: float
+    energy: float
+    steps: int
+    converged: bool
+
+
+@functools.lru_cache(maxsize=8)
+def _tangent_pattern(topology) -> SparsePattern:
+    # 2×2 blocks of the scalar 1-ring pattern: rows 2r + a, columns 2c + b
+    r = np.asarray(topology.pattern_rows)[:, None, None] * 2 + np.arange(2)[None, :, None]
+    c = np.asarray(topology.pattern_cols)[:, None, None] * 2 + np.arange(2)[None, None, :]
+    r, c = np.broadcast_arrays(r, c)
+    n = 2 * topology.n_vertices
+    return SparsePattern(r.reshape(-1), c.reshape(-1), (n, n))
+
+
+@jax.jit
+def _tangent_frames(y, centre):
+    n = (y - centre) / jnp.linalg.norm(y - centre, axis=1, keepdims=True)
+    # any vector not parallel to n: the axis of n's smallest component
+    helper = jax.nn.one_hot(jnp.argmin(jnp.abs(n), axis=1), 3)
+    t1 = jnp.cross(n, helper)
+    t1 = t1 / jnp.linalg.norm(t1, axis=1, keepdims=True)
+    return jnp.stack([t1, jnp.cross(n, t1)], axis=2)  # (V, 3, 2)
+
+
+_PROJECTION = ("radial", "dirichlet")
+
+
+def sphere_projection(mesh: Mesh, *, solver: str = "radial", centre=None, radius=None,
+                      max_steps: int = 10, tol: float = 1e-12,
+                      backend: str | None = None) -> SphereProjection:
+    """Put a nearly round mesh onto a sphere: the last step of :func:`to_sphere`.
+
+    ``solver="radial"`` (default): ``y_i = c + R (x_i − c)/|x_i − c|``. ``solver="dirichlet"``:
+    the mesh on the sphere closest to ``mesh`` in the cotangent (Poisson) norm; it minimises ``(y − x)ᵀ C (y − x)`` (C the cotangent matrix, per coordinate) over vertex
+    positions y with ``|y_i − c| = R``: the integration problem of Eq. (4.7) with the mesh's own
+    edges as targets, ``Σ_ij w_ij |(y_j − y_i) − (x_j − x_i)|²``, restricted to the sphere. The
+    displacement is as harmonic as the constraint allows, so triangle shapes change as little as
+    they can (measured in docs/flow.md). It starts from the radial projection and takes
+    Gauss–Newton steps in the tangent planes (one 2V × 2V sparse SPD solve each), retracting
+    radially. Both have exactly the meshes on the sphere as fixed points. (c, R) default to the
+    algebraic best-fit sphere of x (:func:`roundness`). On flowed meshes the radial one changes
+    corner angles less on average (docs/flow.md, "Roundness").
+
+    Raises
+    ------
+    FoldError : a triangle of the result faces inward (the input is too far from round).
+
+    Example
+    -------
+    >>> p = sphere_projection(flowed_mesh)  # doctest: +SKIP
+    >>> roundness(p.vertices) < 1e-12  # doctest: +SKIP
+    True
+    """
+    x = jnp.asarray(mesh.vertices)
+    if centre is None or radius is None:
+        c_fit, r_fit = _best_sphere(np.asarray(x))
+        centre = c_fit if centre is None else centre
+        radius = r_fit if radius is None else radius
+    centre = jnp.asarray(centre, jnp.float64).reshape(3)
+    radius = float(radius)
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a positive number, not {radius!r}")
+    if int(max_steps) < 0:
+        raise ValueError(f"max_steps must be ≥ 0, not {max_steps!r}")
+    if solver not in _PROJECTION:
+        raise ValueError(f"solver must be one of {_PROJECTION}, not {solver!r}")
+    t = mesh.topology
+    cot = cotan_laplacian_values(mesh)
+    rows, cols = jnp.asarray(t.pattern_rows), jnp.asarray(t.pattern_cols)
+
+    def retract(z):
+        return centre + radius * (z - centre) / jnp.linalg.norm(z - centre, axis=1, keepdims=True)
+
+    def apply_c(z):
+        return jax.ops.segment_sum(cot[:, None] * z[cols], rows, num_segments=t.n_vertices)
+
+    y, steps, converged = retract(x), 0, solver == "radial"
+    for steps in range(1, int(max_steps) + 1 if solver == "dirichlet" else 1):
+        frames = _tangent_frames(y, centre)  # (V, 3, 2)
+        # (Tᵀ C T) a = −Tᵀ C (y − x): the 2×2 block (r, c) is C_rc T_rᵀ T_c
+        blocks = cot[:, None, None] * jnp.einsum("pia,pib->pab", frames[rows], frames[cols])
+        rhs = -jnp.einsum("via,vi->va", frames, apply_c(y - x)).reshape(-1)
+        a = solve(_tangent_pattern(t), blocks.reshape(-1), rhs, backend=backend).reshape(-1, 2)
+        move = jnp.einsum("via,va->vi", frames, a)
+        y = retract(y + move)
+        if float(jnp.max(jnp.linalg.norm(move, axis=1))) <= tol * radius:
+            converged = True
+            break
+    normals = face_normals(mesh.with_vertices(y))
+    outward = jnp.sum(normals * (jnp.mean(y[mesh.faces], axis=1) - centre), axis=1)
+    flips = int(jnp.sum(outward <= 0.0))
+    if flips:
+        raise FoldError(f"sphere projection: {flips} triangle(s) face inward; the mesh is too far "
+                        f"from round (roundness {roundness(x):.3g}): flow it further first")
+    d = y - x
+    energy = float(jnp.sum(d * apply_c(d)) / jnp.sum(x * apply_c(x - jnp.mean(x, 0))))
+    return SphereProjection(vertices=y, centre=centre, radius=radius, energy=energy,
+                            steps=steps, converged=converged)
+
+
 class FlowPath(eqx.Module):
     """The path of a curvature flow: one row per accepted state (the input is row 0).
 
@@ -129,6 +252,9 @@ class FlowPath(eqx.Module):
     roundness : (S,) max radial deviation from the best-fit sphere / radius (:func:`roundness`).
     tau : (S−1,) time step of each accepted step.
     residual : (S−1,) integrability (Poisson, Eq. 4.7) residual of each step's spin transform.
+    period_defect : (S−1,) closing defect of each step (``SpinResult.period_defect``: the
+        largest relative period of the transformed edges around a homology generator; 0 on a
+        sphere).
     angle_distortion_mean, angle_distortion_max : (S,) mean and max |corner angle − input's|,
         degrees (a conformal map keeps them 0).
     area_distortion : (S,) area-weighted RMS of ``log(A_t / A_t⁰)`` with the total area scaled
@@ -146,6 +272,7 @@ class FlowPath(eqx.Module):
     roundness: Float[Array, " S"]
     tau: Float[Array, " S1"]
     residual: Float[Array, " S1"]
+    period_defect: Float[Array, " S1"]
     angle_distortion_mean: Float[Array, " S"]
     angle_distortion_max: Float[Array, " S"]
     area_distortion: Float[Array, " S"]
@@ -167,13 +294,17 @@ class FlowPath(eqx.Module):
         return self.frame(-1)
 
 
-def _closing_projection(mesh: Mesh, rho, free=None):
-    """Project ρ onto first-order closing changes: M_V-orthogonal to ``{1, N_x, N_y, N_z}``.
+def _closing_projection(mesh: Mesh, rho, free=None, constraints=None, closing_steps=0):
+    """Project ρ onto first-order closing changes.
 
-    Genus 0 only (the genus-g periods would add rows to the basis). With a ``free`` mask, ρ is
-    zero off it and the projection is taken in ``M_V`` restricted to the free vertices: the
-    closest such ρ in the M_V norm.
+    Genus 0: M_V-orthogonal to ``{1, N_x, N_y, N_z}``. With a ``free`` mask, ρ is zero off it
+    and the projection is taken in ``M_V`` restricted to the free vertices: the closest such ρ
+    in the M_V norm. Genus g > 0 (``constraints`` of :func:`qsa_jax._closing.closing_constraints`):
+    also onto the null space of the linearised periods, then ``closing_steps`` chord steps that
+    remove the periods left at second order (:func:`qsa_jax._closing.closing_projection`).
     """
+    if constraints is not None:
+        return closing_projection(mesh, rho, constraints=constraints, max_steps=closing_steps)
     if free is None:
         return normalize_rho(mesh, rho, normalize="project")
     from .geometry import vertex_normals
@@ -241,10 +372,20 @@ def _free_mask(mesh: Mesh, fixed):
 
 def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, preserve, fixed,
                     min_angle, tau_min, tau_max, growth, max_residual, eigen_tol, progress, backend,
-                    what):
+                    what, closing_steps=2):
     tau_max = tau if tau_max is None else tau_max
     _check_options(tau, max_steps, tol, preserve, tau_min, tau_max)
-    require_sphere(mesh, what)
+    require_surface(mesh, what)
+    genus = mesh.topology.genus
+    if mesh.topology.boundary_loops:
+        raise MeshError(f"{what} needs a closed surface, but it has "
+                        f"{len(mesh.topology.boundary_loops)} boundary loops; close the holes")
+    if genus and fixed is not None:
+        raise ValueError(f"{what}: fixed= is for genus 0 only (this surface has genus {genus})")
+    if int(closing_steps) != closing_steps or closing_steps < 0:
+        raise ValueError(f"closing_steps must be a non-negative integer, not {closing_steps!r}")
+    # W's minimum: 4π (sphere), 2π² (genus 1, the Clifford torus: Marques–Neves); unknown above
+    w_min = {0: 4 * np.pi, 1: 2 * np.pi**2}.get(genus)
     progress = progress_callback(progress)
     free = _free_mask(mesh, fixed)
     volume0 = signed_volume(mesh)
@@ -257,20 +398,24 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
 
     states = [np.asarray(mesh.vertices)]
     rows = dict(willmore=[energy(mesh)], roundness=[roundness(mesh.vertices)], tau=[],
-                residual=[], dist=[(0.0, 0.0, 0.0)], min_angle=[angle0], seconds=[0.0])
+                residual=[], period=[], dist=[(0.0, 0.0, 0.0)], min_angle=[angle0], seconds=[0.0])
     history, current, rejected = [], mesh, 0
 
     def done():
-        if tol is not None and h0 is _zero and rows["willmore"][-1] / (4 * np.pi) - 1 <= tol:
+        if (tol is not None and h0 is _zero and w_min is not None
+                and rows["willmore"][-1] / w_min - 1 <= tol):
             return True
         return round_tol is not None and rows["roundness"][-1] <= round_tol
 
     while len(rows["tau"]) < max_steps and not done():
         k = len(rows["tau"]) + 1
         solver_failures = 0
+        # the periods' Jacobian depends on the mesh only: once per step, not per retry
+        constraints = closing_constraints(current, backend=backend) if genus else None
         while True:
             H = mean_curvature(current)
-            rho = _closing_projection(current, -tau * (H - h0(current)), free)
+            rho = _closing_projection(current, -tau * (H - h0(current)), free, constraints,
+                                      closing_steps)
             try:
                 out = spin_transform(current, rho, normalize="none", placement="area",
                                      backend=backend, tol=eigen_tol, max_steps=1000)
@@ -322,12 +467,14 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
         rows["roundness"].append(roundness(new.vertices))
         rows["tau"].append(tau)
         rows["residual"].append(float(out.poisson_residual))
+        rows["period"].append(float(out.period_defect))
         rows["dist"].append(_distortion(mesh, new))
         rows["min_angle"].append(float(jnp.degrees(jnp.min(corner_angles(new)))))
         rows["seconds"].append(time.perf_counter() - start)
         history.append(f"step {k}: tau={tau:.3g} W/4pi={w_new / (4 * np.pi):.6g} "
                        f"roundness={rows['roundness'][-1]:.3g} "
-                       f"residual={rows['residual'][-1]:.2g}")
+                       f"residual={rows['residual'][-1]:.2g}"
+                       + (f" period_defect={rows['period'][-1]:.2g}" if genus else ""))
         if progress is not None:
             progress(Progress("flow", f"tau={tau:.3g} roundness={rows['roundness'][-1]:.3g}",
                               step=k, seconds=rows["seconds"][-1], value=w_new / (4 * np.pi)))
@@ -342,6 +489,7 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
         roundness=jnp.asarray(rows["roundness"]),
         tau=jnp.asarray(rows["tau"]),
         residual=jnp.asarray(rows["residual"]),
+        period_defect=jnp.asarray(rows["period"]),
         angle_distortion_mean=jnp.asarray(dist[:, 0]),
         angle_distortion_max=jnp.asarray(dist[:, 1]),
         area_distortion=jnp.asarray(dist[:, 2]),
@@ -380,6 +528,7 @@ def willmore_flow(
     growth: float = 2.0,
     max_residual: float = 0.05,
     eigen_tol: float = 1e-7,
+    closing_steps: int = 2,
     progress=None,
     backend: str | None = None,
 ) -> FlowPath:
@@ -392,7 +541,10 @@ def willmore_flow(
     Parameters
     ----------
     mesh : Mesh
-        Closed, genus 0, outward (else :class:`MeshError`).
+        Closed, connected, outward, of any genus (else :class:`MeshError`). For genus g > 0
+        the closing projection also removes the linearised periods around the 2g homology
+        generators (:func:`qsa_jax._closing.closing_projection`), and ``FlowPath.period_defect``
+        reports what is left after each step.
     max_steps : int
         Step budget (accepted steps).
     tau : float
@@ -410,7 +562,8 @@ def willmore_flow(
         spin transformation; above ~5% the least-squares integration distorts angles (on spot,
         τ = 1 from the input: residual 0.095 and 57° max angle change; τ = 0.5: 0.023, 20°).
     tol : float or None
-        Stop when ``W/4π − 1 ≤ tol`` (W within ``tol`` of its minimum 4π).
+        Stop when ``W/W_min − 1 ≤ tol``, with ``W_min = 4π`` (genus 0) or ``2π²`` (genus 1, the
+        Clifford torus); not used for genus ≥ 2 (the minimum is not known).
     round_tol : float or None
         Stop when :func:`roundness` ≤ ``round_tol``.
     preserve : {"area", "volume"}
@@ -427,6 +580,9 @@ def willmore_flow(
         ``spin_transform``'s 1e-10: near the sphere the smallest eigenvalue of blub's ``E``
         stalls at residual ~3e-8 for every τ, and a flow step needs far less (its
         integrability residual is ~1e-3).
+    closing_steps : int
+        Genus g > 0 only: chord corrections after the linear period projection (each one
+        eigensolve), driving the actual periods of the step toward zero.
     progress : None, True or callable ``(Progress)``
         One report per accepted step (``step``, ``seconds`` since the start, ``value`` = W/4π)
         and per rejected step.
@@ -438,7 +594,7 @@ def willmore_flow(
 
     Raises
     ------
-    MeshError : not a closed genus-0 outward mesh.
+    MeshError : not one closed, outward surface.
     FoldError : a step folds the mesh at the smallest τ allowed (or at the fixed τ).
     FlowError : no step lowers W at ``tau_min``, or values turn non-finite.
     ValueError : an option is invalid.
@@ -453,7 +609,8 @@ def willmore_flow(
                            tol=tol, round_tol=round_tol, preserve=preserve, fixed=fixed,
                            min_angle=min_angle, tau_min=tau_min, tau_max=tau_max,
                            growth=growth, max_residual=max_residual, eigen_tol=eigen_tol,
-                           progress=progress, backend=backend, what="Willmore flow")
+                           progress=progress, backend=backend, what="Willmore flow",
+                           closing_steps=closing_steps)
 
 
 def cmc_flow(
@@ -471,6 +628,7 @@ def cmc_flow(
     growth: float = 2.0,
     max_residual: float = 0.05,
     eigen_tol: float = 1e-7,
+    closing_steps: int = 2,
     progress=None,
     backend: str | None = None,
 ) -> FlowPath:
@@ -491,7 +649,8 @@ def cmc_flow(
                            tol=None, round_tol=round_tol, preserve=preserve, fixed=fixed,
                            min_angle=min_angle, tau_min=tau_min, tau_max=tau_max,
                            growth=growth, max_residual=max_residual, eigen_tol=eigen_tol,
-                           progress=progress, backend=backend, what="CMC flow")
+                           progress=progress, backend=backend, what="CMC flow",
+                           closing_steps=closing_steps)
 
 
 class SphereResult(eqx.Module):
@@ -499,19 +658,29 @@ class SphereResult(eqx.Module):
 
     Attributes
     ----------
-    vertices : (V, 3) the round mesh (the flow's last state, not snapped onto the sphere).
-    centre, radius : best-fit sphere.
-    roundness : max radial deviation / radius.
-    willmore_excess : ``W/4π − 1``.
+    vertices : (V, 3) the round mesh: the flow's last state put onto its best-fit sphere by
+        :func:`sphere_projection` (or the flow's last state itself, ``project_at=None``).
+    centre, radius : the sphere (best fit of the flow's last state).
+    roundness : max radial deviation / radius of ``vertices``.
+    flow_roundness : the same, of the flow's last state (before the projection).
+    willmore_excess : ``W/4π − 1`` of ``vertices``.
+    steps : flow steps, plus one if the projection ran.
+    projected : whether the projection ran.
+    angle_change_mean, angle_change_max : corner-angle change of the projection, degrees.
     converged : roundness ≤ the requested tolerance.
-    path : the :class:`FlowPath`.
+    path : the :class:`FlowPath` (the flow only, without the projection).
     """
 
     vertices: Float[Array, "V 3"]
     centre: Float[Array, " 3"]
     radius: float
     roundness: float
+    flow_roundness: float
     willmore_excess: float
+    steps: int
+    projected: bool
+    angle_change_mean: float
+    angle_change_max: float
     converged: bool
     path: FlowPath
 
@@ -520,33 +689,71 @@ class SphereResult(eqx.Module):
         return Mesh(self.vertices, self.path.topology, validate=False)
 
 
-def to_sphere(mesh: Mesh, *, round_tol: float = 1e-4, max_steps: int = 30, tau: float = 1.0,
-              strict: bool = False, progress=None, backend: str | None = None) -> SphereResult:
-    """Flow a closed genus-0 mesh until round (Willmore flow, :func:`willmore_flow`).
+def to_sphere(mesh: Mesh, *, round_tol: float = 1e-4, max_steps: int = 30,
+              project_at: float | None = 0.05, solver: str = "radial", strict: bool = False,
+              progress=None, **flow_options) -> SphereResult:
+    """Flow a closed genus-0 mesh until round (Willmore flow, then a projection onto its sphere).
 
-    Round means max radial deviation from the best-fit sphere ≤ ``round_tol`` × radius. The
-    flow also stops after ``max_steps``; then ``converged`` is False, and ``strict=True`` raises
-    :class:`FlowError` instead of warning.
+    Round means max radial deviation from the best-fit sphere ≤ ``round_tol`` × radius.
+    :func:`willmore_flow` runs until the roundness is ≤ ``project_at`` (or ``round_tol``), then
+    :func:`sphere_projection` (``solver``) puts the vertices onto the best-fit sphere: one more
+    step, which on flowed meshes changes corner angles by a few hundredths of a degree on
+    average (docs/flow.md). The flow alone stalls near 5e-3 on irregular meshes, because the
+    discrete W is not minimised by a mesh on a sphere; ``project_at=None`` returns the flow's
+    state as it is. The flow also stops after ``max_steps``; then ``converged`` is False, and
+    ``strict=True`` raises :class:`FlowError` instead of warning. ``flow_options`` (``tau``,
+    ``max_residual``, ``backend``, ...) go to :func:`willmore_flow`.
 
     Example
     -------
     >>> s = to_sphere(load_mesh("spot.obj"))  # doctest: +SKIP
-    >>> s.roundness, s.willmore_excess  # doctest: +SKIP
+    >>> s.roundness <= 1e-4, s.steps  # doctest: +SKIP
     """
-    path = willmore_flow(mesh, max_steps=max_steps, tau=tau, tol=None, round_tol=round_tol,
-                         progress=progress, backend=backend)
-    x = np.asarray(path.vertices[-1])
+    require_sphere(mesh, "to_sphere")
+    if project_at is not None and not project_at > 0:
+        raise ValueError(f"project_at must be positive or None, not {project_at!r}")
+    if solver not in _PROJECTION:
+        raise ValueError(f"solver must be one of {_PROJECTION}, not {solver!r}")
+    stop = round_tol if project_at is None else max(round_tol, project_at)
+    for name in ("tol", "round_tol"):
+        if name in flow_options:
+            raise TypeError(f"to_sphere sets willmore_flow's {name}= itself (use round_tol "
+                            "and project_at)")
+    backend = flow_options.get("backend")
+    path = willmore_flow(mesh, max_steps=max_steps, tol=None, round_tol=stop,
+                         progress=progress, **flow_options)
+    last = path.mesh
+    x = np.asarray(last.vertices)
     centre, radius = _best_sphere(x)
-    r = float(path.roundness[-1])
-    excess = float(path.willmore[-1]) / (4 * np.pi) - 1
-    if not path.converged:
+    r_flow = float(path.roundness[-1])
+    projected = project_at is not None and r_flow <= project_at and r_flow > round_tol
+    change = (0.0, 0.0)
+    if projected:
+        proj = sphere_projection(last, solver=solver, centre=centre, radius=radius,
+                                 backend=backend)
+        d = jnp.degrees(jnp.abs(corner_angles(last.with_vertices(proj.vertices))
+                                - corner_angles(last)))
+        x, change = np.asarray(proj.vertices), (float(jnp.mean(d)), float(jnp.max(d)))
+        if progress is not None:
+            progress_callback(progress)(Progress(
+                "flow", f"projected onto the sphere ({solver}): angles change "
+                f"{change[0]:.3g}° mean, {change[1]:.3g}° max", step=path.steps + 1))
+    r = roundness(x)
+    out_mesh = last.with_vertices(jnp.asarray(x))
+    excess = float(willmore_energy(out_mesh)) / (4 * np.pi) - 1
+    converged = r <= round_tol
+    if not converged:
         msg = (f"to_sphere: roundness {r:.3g} > {round_tol:g} after {path.steps} steps "
-               f"(W/4pi - 1 = {excess:.3g}); raise max_steps or loosen round_tol")
+               f"(W/4pi - 1 = {excess:.3g}); raise max_steps, raise project_at or loosen "
+               "round_tol")
         if strict:
             raise FlowError(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
     return SphereResult(vertices=jnp.asarray(x), centre=jnp.asarray(centre), radius=radius,
-                        roundness=r, willmore_excess=excess, converged=path.converged, path=path)
+                        roundness=r, flow_roundness=r_flow, willmore_excess=excess,
+                        steps=path.steps + int(projected), projected=bool(projected),
+                        angle_change_mean=change[0], angle_change_max=change[1],
+                        converged=bool(converged), path=path)
 
 
 def from_sphere(sphere, rho, **spin_options) -> SpinResult:

@@ -138,14 +138,74 @@ def test_fixed_region_keeps_its_shape_better(bumpy):
 
 def test_to_sphere_reports_and_strict(bumpy):
     with pytest.warns(RuntimeWarning, match="roundness"):
-        s = to_sphere(bumpy, max_steps=2)
-    assert not s.converged and s.roundness == pytest.approx(roundness(s.vertices))
+        s = to_sphere(bumpy, max_steps=2, project_at=None)
+    assert not s.converged and not s.projected
+    assert s.roundness == pytest.approx(roundness(s.vertices))
     assert s.willmore_excess == pytest.approx(
         float(willmore_energy(s.mesh)) / (4 * np.pi) - 1, rel=1e-12)
     with pytest.raises(FlowError, match="roundness"):
-        to_sphere(bumpy, max_steps=1, strict=True)
-    loose = to_sphere(bumpy, max_steps=10, round_tol=0.02)
+        to_sphere(bumpy, max_steps=1, strict=True, project_at=1e-3)
+    loose = to_sphere(bumpy, max_steps=10, round_tol=0.02, project_at=None)
     assert loose.converged and loose.roundness <= 0.02 and loose.path.steps < 10
+
+
+def _sphere_fit(x):
+    """Geometric least-squares sphere (scipy), independent of flow.roundness' algebraic fit."""
+    from scipy.optimize import least_squares
+
+    c0 = x.mean(axis=0)
+    p0 = np.append(c0, np.linalg.norm(x - c0, axis=1).mean())
+    fit = least_squares(lambda p: np.linalg.norm(x - p[:3], axis=1) - p[3], p0, xtol=1e-15,
+                        ftol=1e-15, gtol=1e-15)
+    c, r = fit.x[:3], fit.x[3]
+    return float(np.max(np.abs(np.linalg.norm(x - c, axis=1) - r)) / r)
+
+
+def _angle_change(a, b):
+    from qsa_jax.geometry import corner_angles
+
+    return np.degrees(np.abs(np.asarray(corner_angles(a)) - np.asarray(corner_angles(b))))
+
+
+def test_to_sphere_is_round_to_1e4(bumpy):
+    s = to_sphere(_bumpy(3), max_steps=10)
+    flow_only = s.path.mesh
+    assert s.converged and s.projected and s.steps <= 10
+    assert s.flow_roundness > 1e-3  # the flow alone stalls: the projection does the last step
+    assert _sphere_fit(np.asarray(s.vertices)) <= 1e-4
+    # the projection is almost free in angles: measured 0.03° mean on this mesh
+    change = _angle_change(s.mesh, flow_only)
+    assert change.mean() == pytest.approx(s.angle_change_mean, rel=1e-9)
+    assert change.mean() < 0.1 and change.max() < 2.0
+    # and W/4π − 1 of the round mesh is its discretisation error, small (icosphere(3): ~4e-3)
+    assert abs(s.willmore_excess) < 1e-2
+
+
+def test_sphere_projection_solvers():
+    from qsa_jax.flow import sphere_projection
+
+    # a mesh on a sphere is a fixed point of both
+    v, f = icosphere(3, radius=2.0)
+    on = Mesh(v + 1.0, f)
+    for solver in ("radial", "dirichlet"):
+        p = sphere_projection(on, solver=solver)
+        assert np.max(np.abs(np.asarray(p.vertices) - np.asarray(on.vertices))) < 1e-10
+    # a nearly round mesh: both put it on the sphere; the Dirichlet one minimises the cotangent
+    # energy of the displacement, so it is below the radial one's (SciPy cotangent matrix)
+    near = flowed_mesh = willmore_flow(_bumpy(2), max_steps=4, tol=None).mesh
+    cm = _cmcf()
+    C = cm.cotan_matrix(np.asarray(near.vertices), np.asarray(near.faces))
+    energies = {}
+    for solver in ("radial", "dirichlet"):
+        p = sphere_projection(near, solver=solver)
+        y = np.asarray(p.vertices)
+        assert _sphere_fit(y) < 1e-12
+        d = y - np.asarray(flowed_mesh.vertices)
+        energies[solver] = float(np.sum(d * (C @ d)))
+    assert p.converged and p.steps <= 10
+    assert energies["dirichlet"] < energies["radial"]
+    with pytest.raises(ValueError, match="solver"):
+        sphere_projection(near, solver="snap")
 
 
 @pytest.fixture(scope="module")
@@ -203,8 +263,17 @@ def test_named_errors(bumpy, tmp_path):
     import trimesh
 
     torus = trimesh.creation.torus(1.0, 0.3)
-    with pytest.raises(MeshError):
-        willmore_flow(Mesh(torus.vertices, torus.faces))
+    with pytest.raises(MeshError, match="genus"):  # the flow takes any genus, to_sphere not
+        to_sphere(Mesh(torus.vertices, torus.faces))
+    with pytest.raises(ValueError, match="fixed"):
+        willmore_flow(Mesh(torus.vertices, torus.faces), fixed=[0])
+    open_faces = np.asarray(bumpy.faces)[1:]  # one triangle removed: a hole
+    with pytest.raises(MeshError, match="boundary"):
+        willmore_flow(Mesh(np.asarray(bumpy.vertices), open_faces))
+    with pytest.raises(ValueError, match="project_at"):
+        to_sphere(bumpy, project_at=0.0)
+    with pytest.raises(ValueError, match="solver"):
+        to_sphere(bumpy, solver="snap")
     with pytest.raises(ValueError, match="tau"):
         willmore_flow(bumpy, tau=-1.0)
     with pytest.raises(ValueError, match="preserve"):
@@ -242,6 +311,18 @@ def test_cli_flow(tmp_path, bumpy):
         main(["flow", str(src), "-o", str(tmp_path / "x.obj"), "--tau", "-1"])
     assert usage.value.code == 2
     assert not (tmp_path / "x.obj").exists()
+
+
+@pytest.mark.slow
+def test_spot_round_to_1e4_in_10_steps():
+    from conftest import load_shared
+
+    spot = load_shared("crane_spot.obj")
+    s = to_sphere(spot, max_steps=10)
+    assert s.converged and s.steps <= 10  # measured: 4 flow steps + the projection
+    assert _sphere_fit(np.asarray(s.vertices)) <= 1e-4
+    assert s.angle_change_mean < 0.1  # measured 0.02°
+    assert np.all(np.diff(np.asarray(s.path.willmore)) < 0)
 
 
 @pytest.mark.slow
