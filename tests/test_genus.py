@@ -405,3 +405,47 @@ def test_curvature_steps_flow_the_bumpy_torus_to_the_clifford_torus():
     assert W[0] / target > 1.5
     assert abs(W[-1] / target - 1) <= 0.01
     assert max(defects) <= 1e-2 and defects[-1] <= 1e-5
+
+
+# -- 4. the flow itself on genus 1 (qsa_jax.flow.willmore_flow with the genus-g projection) -------
+
+
+def test_willmore_flow_takes_the_bumpy_torus_to_the_clifford_torus():
+    from qsa_jax.flow import willmore_flow
+
+    start = _bumpy_torus()
+    path = willmore_flow(start, max_steps=6, tol=None)
+    W = np.asarray(path.willmore)
+    target = 2 * np.pi**2
+    defects = np.asarray(path.period_defect)
+    print(f"\n[flow genus 1] W/2π² {np.array2string(W / target, precision=4)}; period defects "
+          f"{np.array2string(defects, precision=1)}; tau {np.asarray(path.tau)}")
+    assert W[0] == pytest.approx(willmore(start), rel=1e-12)
+    assert np.all(np.diff(W) < 0) and W[0] / target > 1.5
+    # the analytic minimum 2π², up to this grid's discretisation (the unbumped 40×24 torus: 0.988)
+    assert abs(W[-1] / target - 1) <= 0.02
+    assert abs(W[-1] / willmore(_torus()[3]) - 1) <= 0.02
+    # the first (largest) step keeps a second-order period; later steps close to ~1e-7
+    assert defects.shape == (path.steps,) and defects[0] <= 1e-2 and np.all(defects[1:] <= 1e-4)
+    # the same first step with the genus-0 projection only leaves periods ~50× larger
+    from qsa_jax.flow import _closing_projection
+
+    tau0 = float(path.tau[0])
+    rho0 = _closing_projection(start, -tau0 * mean_curvature(start))  # {1, N} only
+    sphere_only = spin_transform(start, rho0, normalize="none", tol=1e-7, max_steps=1000)
+    assert float(sphere_only.period_defect) > 20 * defects[0]
+
+
+@pytest.mark.slow
+def test_willmore_flow_on_bob_reports_small_period_defects():
+    from qsa_jax.flow import willmore_flow
+
+    path = willmore_flow(_bob(), max_steps=3, tol=None)
+    W = np.asarray(path.willmore) / (2 * np.pi**2)
+    defects = np.asarray(path.period_defect)
+    print(f"\n[flow bob] W/2π² {np.array2string(W, precision=4)}; period defects "
+          f"{np.array2string(defects, precision=1)}")
+    assert np.all(np.diff(W) < 0)
+    assert W[-1] > 1.0  # W ≥ 2π² for every torus (Marques–Neves): bob's class stays above
+    assert W[-1] < 0.6 * W[0]
+    assert np.all(defects <= 1e-2) and defects[-1] <= 1e-5
