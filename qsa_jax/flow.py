@@ -260,6 +260,7 @@ class FlowPath(eqx.Module):
     area_distortion : (S,) area-weighted RMS of ``log(A_t / A_t⁰)`` with the total area scaled
         out (how non-uniformly the triangles were scaled).
     min_angle : (S,) smallest corner angle, degrees.
+    area_ratio : (S,) largest / smallest vertex area (conformal crowding: see ``max_area_ratio``).
     seconds : (S,) wall time from the start to each state.
     steps : accepted steps.
     rejected : steps rejected and retried with a smaller τ.
@@ -277,6 +278,7 @@ class FlowPath(eqx.Module):
     angle_distortion_max: Float[Array, " S"]
     area_distortion: Float[Array, " S"]
     min_angle: Float[Array, " S"]
+    area_ratio: Float[Array, " S"]
     seconds: Float[Array, " S"]
     steps: int
     rejected: int
@@ -331,6 +333,11 @@ def _fold_check(old: Mesh, new: SpinResult, min_angle: float) -> str | None:
     return None
 
 
+def _area_ratio(mesh: Mesh) -> float:
+    a = vertex_areas(mesh)
+    return float(jnp.max(a) / jnp.min(a))
+
+
 def _distortion(source: Mesh, mesh: Mesh):
     d = jnp.degrees(jnp.abs(corner_angles(mesh) - corner_angles(source)))
     a0, a = face_areas(source), face_areas(mesh)
@@ -372,7 +379,7 @@ def _free_mask(mesh: Mesh, fixed):
 
 def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, preserve, fixed,
                     min_angle, tau_min, tau_max, growth, max_residual, eigen_tol, progress, backend,
-                    what, closing_steps=2):
+                    what, closing_steps=2, max_area_ratio=1e15):
     tau_max = tau if tau_max is None else tau_max
     _check_options(tau, max_steps, tol, preserve, tau_min, tau_max)
     require_surface(mesh, what)
@@ -382,6 +389,8 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
                         f"{len(mesh.topology.boundary_loops)} boundary loops; close the holes")
     if genus and fixed is not None:
         raise ValueError(f"{what}: fixed= is for genus 0 only (this surface has genus {genus})")
+    if not max_area_ratio > 1:
+        raise ValueError(f"max_area_ratio must be > 1, not {max_area_ratio!r}")
     if int(closing_steps) != closing_steps or closing_steps < 0:
         raise ValueError(f"closing_steps must be a non-negative integer, not {closing_steps!r}")
     # W's minimum: 4π (sphere), 2π² (genus 1, the Clifford torus: Marques–Neves); unknown above
@@ -398,7 +407,8 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
 
     states = [np.asarray(mesh.vertices)]
     rows = dict(willmore=[energy(mesh)], roundness=[roundness(mesh.vertices)], tau=[],
-                residual=[], period=[], dist=[(0.0, 0.0, 0.0)], min_angle=[angle0], seconds=[0.0])
+                residual=[], period=[], dist=[(0.0, 0.0, 0.0)], min_angle=[angle0], seconds=[0.0],
+                area_ratio=[_area_ratio(mesh)])
     history, current, rejected = [], mesh, 0
 
     def done():
@@ -461,8 +471,22 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
                 progress(Progress("flow", f"rejected (tau={tau:.3g}: {problem})", step=k,
                                   seconds=time.perf_counter() - start))
             tau /= 2
+        ratio = _area_ratio(new)
+        if ratio > max_area_ratio:
+            # conformal crowding (measured on wolf0): whole regions shrink by orders of
+            # magnitude per step; past ~1e15 float64 cannot resolve the mass matrix, and the
+            # eigensolver stalls at ~1e-4 even for ρ = 0
+            a = np.asarray(vertex_areas(new))
+            tiny = int(np.sum(a < 1e-9 * a.sum()))
+            raise FlowError(
+                f"{what}: step {k} would crowd the mesh: the vertex areas span a factor "
+                f"{ratio:.3g} > max_area_ratio={max_area_ratio:g} ({tiny} of {len(a)} vertices "
+                f"below 1e-9 of the total area). A conformal map squeezes long or thin parts "
+                "exponentially; this mesh cannot be flowed further in float64. Remesh the thin "
+                "parts, or stop earlier (max_steps).")
         current = new
         states.append(np.asarray(new.vertices))
+        rows["area_ratio"].append(ratio)
         rows["willmore"].append(w_new)
         rows["roundness"].append(roundness(new.vertices))
         rows["tau"].append(tau)
@@ -494,6 +518,7 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
         angle_distortion_max=jnp.asarray(dist[:, 1]),
         area_distortion=jnp.asarray(dist[:, 2]),
         min_angle=jnp.asarray(rows["min_angle"]),
+        area_ratio=jnp.asarray(rows["area_ratio"]),
         seconds=jnp.asarray(rows["seconds"]),
         steps=len(rows["tau"]),
         rejected=rejected,
@@ -529,6 +554,7 @@ def willmore_flow(
     max_residual: float = 0.05,
     eigen_tol: float = 1e-7,
     closing_steps: int = 2,
+    max_area_ratio: float = 1e15,
     progress=None,
     backend: str | None = None,
 ) -> FlowPath:
@@ -583,6 +609,10 @@ def willmore_flow(
     closing_steps : int
         Genus g > 0 only: chord corrections after the linear period projection (each one
         eigensolve), driving the actual periods of the step toward zero.
+    max_area_ratio : float
+        A step after which the largest / smallest vertex area exceeds this raises
+        :class:`FlowError` (conformal crowding: thin or long parts shrink exponentially under
+        a conformal map; near 1/eps of float64 the eigensolve can no longer converge).
     progress : None, True or callable ``(Progress)``
         One report per accepted step (``step``, ``seconds`` since the start, ``value`` = W/4π)
         and per rejected step.
@@ -610,7 +640,7 @@ def willmore_flow(
                            min_angle=min_angle, tau_min=tau_min, tau_max=tau_max,
                            growth=growth, max_residual=max_residual, eigen_tol=eigen_tol,
                            progress=progress, backend=backend, what="Willmore flow",
-                           closing_steps=closing_steps)
+                           closing_steps=closing_steps, max_area_ratio=max_area_ratio)
 
 
 def cmc_flow(
@@ -629,6 +659,7 @@ def cmc_flow(
     max_residual: float = 0.05,
     eigen_tol: float = 1e-7,
     closing_steps: int = 2,
+    max_area_ratio: float = 1e15,
     progress=None,
     backend: str | None = None,
 ) -> FlowPath:
@@ -650,7 +681,7 @@ def cmc_flow(
                            min_angle=min_angle, tau_min=tau_min, tau_max=tau_max,
                            growth=growth, max_residual=max_residual, eigen_tol=eigen_tol,
                            progress=progress, backend=backend, what="CMC flow",
-                           closing_steps=closing_steps)
+                           closing_steps=closing_steps, max_area_ratio=max_area_ratio)
 
 
 class SphereResult(eqx.Module):

@@ -337,3 +337,26 @@ def test_spot_rounder_in_10_steps_than_cmcf_in_40():
     assert float(path.roundness[-1]) < cm["roundness"][-1]
     assert float(path.angle_distortion_mean[-1]) < 5.0
     assert float(path.min_angle[-1]) > 0.9 * float(path.min_angle[0])
+
+
+def test_area_ratio_and_crowding_error(bumpy, flowed):
+    cm = _cmcf()
+    for k in (0, len(flowed.area_ratio) - 1):
+        a = cm.mass_diagonal(np.asarray(flowed.vertices[k]), np.asarray(bumpy.faces))
+        assert float(flowed.area_ratio[k]) == pytest.approx(a.max() / a.min(), rel=1e-10)
+    limit = 0.999 * float(flowed.area_ratio[1])  # just below what step 1 reaches
+    with pytest.raises(FlowError, match="crowd"):
+        willmore_flow(bumpy, max_steps=1, tol=None, max_area_ratio=limit)
+    with pytest.raises(ValueError, match="max_area_ratio"):
+        willmore_flow(bumpy, max_area_ratio=0.5)
+
+
+@pytest.mark.slow
+def test_wolf0_stops_with_a_crowding_error():
+    from conftest import load_shared
+
+    wolf = load_shared("tosca_wolf0.off")
+    # measured: vertex areas span 1.5e3 in the input, 5e6, 8e10, 1.6e13, 2.8e14, 1.7e15 after
+    # steps 1..5 (most of the body shrinks); step 5 trips the default limit 1e15
+    with pytest.raises(FlowError, match="step 5 would crowd"):
+        willmore_flow(wolf, max_steps=10, tol=None)
