@@ -29,12 +29,14 @@ from pathlib import Path
 import numpy as np
 
 import qsa_jax as qsa
-from qsa_jax.flow import FlowError, encode, eigen_family, willmore_flow
+from qsa_jax.flow import (FlowError, _closing_projection, _distortion, encode, eigen_family,
+                          sphere_projection, willmore_energy, willmore_flow)
+from qsa_jax.geometry import mean_curvature
 from qsa_jax.linalg import ConvergenceError, FactorizationError
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from _cmcf import cmcf  # noqa: E402
+from _cmcf import cmcf, sphere_deviation  # noqa: E402
 
 DATA = Path(os.environ.get("QSA_SHARED_DATA", ROOT.parent / "shared" / "data"))
 OUT = ROOT / "benchmarks" / "results" / "bench_flow.json"
@@ -55,7 +57,40 @@ def first_reach(roundness, seconds, target):
     return (None, None) if hit.size == 0 else (int(hit[0]), float(seconds[hit[0]]))
 
 
-def run(name, flow_steps, cmcf_steps):
+def finish(v0, x, f, seconds_so_far, steps_so_far):
+    """Project a state onto its sphere (to_sphere's last step) and measure it."""
+    t = time.perf_counter()
+    proj = sphere_projection(qsa.Mesh(x, f, validate=False))
+    y = np.asarray(proj.vertices)
+    dt = time.perf_counter() - t
+    ang = np.abs(corner_angles_np(y, f) - corner_angles_np(v0, f))
+    return {"steps": steps_so_far + 1, "seconds": seconds_so_far + dt, "projection_seconds": dt,
+            "roundness": sphere_deviation(y), "roundness_before": sphere_deviation(x),
+            "projection_angle_change_mean": float(
+                np.abs(corner_angles_np(y, f) - corner_angles_np(x, f)).mean()),
+            "angle_distortion_mean": float(ang.mean()), "angle_distortion_max": float(ang.max()),
+            "min_angle_after": float(corner_angles_np(y, f).min()),
+            "w_excess": float(willmore_energy(qsa.Mesh(y, f, validate=False))) / (4 * np.pi) - 1}
+
+
+def profile_step(mesh):
+    """Seconds per stage of one flow step's spin transform on ``mesh`` (already compiled)."""
+    stages = {}
+    qsa.linalg.reset_counters()
+    rho = _closing_projection(mesh, -0.125 * mean_curvature(mesh))
+    t = time.perf_counter()
+    qsa.spin_transform(mesh, rho, normalize="none", placement="area", tol=1e-7, max_steps=1000,
+                       progress=lambda e: stages.__setitem__(e.stage, e.seconds))
+    stages["total"] = time.perf_counter() - t
+    t = time.perf_counter()
+    _distortion(mesh, mesh)
+    willmore_energy(mesh)
+    stages["diagnostics (distortion, W)"] = time.perf_counter() - t
+    stages["counters"] = dict(qsa.linalg.counters())
+    return stages
+
+
+def run(name, flow_steps, cmcf_steps, project_at):
     mesh = qsa.load_mesh(DATA / name)
     v0, f = np.asarray(mesh.vertices), mesh.faces
     ang0 = corner_angles_np(v0, f)
@@ -63,6 +98,10 @@ def run(name, flow_steps, cmcf_steps):
     t = time.perf_counter()
     willmore_flow(mesh, max_steps=1, tol=None)
     compile_seconds = time.perf_counter() - t
+    try:  # compiles the projection for this size too (the input itself may fold: no matter)
+        sphere_projection(mesh)
+    except FlowError:
+        pass
     t = time.perf_counter()
     path = willmore_flow(mesh, max_steps=flow_steps, tol=None)
     flow_total = time.perf_counter() - t
@@ -89,6 +128,8 @@ def run(name, flow_steps, cmcf_steps):
                  "min_angle_after": float(path.min_angle[-1]),
                  "poisson_residual_max": float(np.max(np.asarray(path.residual))),
                  "poisson_residual_last": float(path.residual[-1]),
+                 "area_ratio": np.asarray(path.area_ratio).tolist(),
+                 "seconds": np.asarray(path.seconds).tolist(),
                  "tau": np.asarray(path.tau).tolist()},
         "cmcf": {"steps_to_common": cs, "seconds_to_common": ct, "total_seconds": cm_total,
                  "steps": cm["steps"], "roundness": r_cm.tolist(),
@@ -97,6 +138,27 @@ def run(name, flow_steps, cmcf_steps):
                  "min_angle_after": float(corner_angles_np(cm["vertices"][-1], f).min())},
     }
     row["time_ratio_flow_over_cmcf"] = (ft / ct) if (ft is not None and ct) else None
+    # round (≤ 1e-4): each method until its roundness ≤ project_at, then to_sphere's projection
+    # (the flow's prefix is exactly to_sphere's flow: same options, stopped at project_at)
+    row["project_at"] = project_at
+    k, tk = first_reach(r_flow, np.asarray(path.seconds), project_at)
+    row["flow_round"] = None if k is None else finish(v0, np.asarray(path.vertices[k]), f, tk, k)
+    k, tk = first_reach(r_cm, cm["seconds"], project_at)
+    row["cmcf_round"] = None if k is None else finish(v0, cm["vertices"][k], f, tk, k)
+    if row["flow_round"] and row["cmcf_round"]:
+        row["time_ratio_to_round"] = row["flow_round"]["seconds"] / row["cmcf_round"]["seconds"]
+    if row["flow_round"] is None and mesh.n_vertices < 10000:
+        # the thin-part case (bunny ears): a looser residual rule lets τ grow
+        t = time.perf_counter()
+        loose = willmore_flow(mesh, max_steps=flow_steps, tol=None, max_residual=0.1,
+                              round_tol=project_at)
+        k, tk = first_reach(np.asarray(loose.roundness), np.asarray(loose.seconds), project_at)
+        row["flow_round_max_residual_0.1"] = None if k is None else dict(
+            finish(v0, np.asarray(loose.vertices[k]), f, tk, k), tau=np.asarray(loose.tau).tolist(),
+            rejected=loose.rejected, poisson_residual_max=float(np.max(np.asarray(loose.residual))))
+        row["flow_round_max_residual_0.1_total_seconds"] = time.perf_counter() - t
+    if mesh.n_vertices > 20000:
+        row["profile_step"] = profile_step(path.frame(1))
     return mesh, path, row
 
 
@@ -108,12 +170,16 @@ def main():
     ap.add_argument("--figures", action="store_true", help="with --encode: draw docs/figures")
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--meshes", nargs="*")
+    ap.add_argument("--project-at", type=float, default=0.05,
+                    help="roundness at which to_sphere projects onto the sphere")
     args = ap.parse_args()
     names = args.meshes or (MESHES[:1] + MESHES[2:3] if args.quick else MESHES)
     results = {"load_before": os.getloadavg(), "cpus": os.cpu_count(), "meshes": []}
+    print("load", results["load_before"], flush=True)
     for name in names:
         try:
-            mesh, path, row = run(name, 6 if args.quick else 10, 40 if args.quick else 100)
+            mesh, path, row = run(name, 6 if args.quick else 10, 40 if args.quick else 100,
+                                  args.project_at)
         except FlowError as exc:  # a named failure is a result: record it and go on
             results["meshes"].append({"mesh": name, "flow_error": str(exc)})
             print(f"{name}: {type(exc).__name__}: {exc}", flush=True)
@@ -131,6 +197,19 @@ def main():
               f"{fl['min_angle_before']:.2f}->{fl['min_angle_after']:.2f} (cMCF "
               f"{cm['min_angle_after']:.2f}) residual {fl['poisson_residual_max']:.2g}",
               flush=True)
+        for key in ("flow_round", "cmcf_round", "flow_round_max_residual_0.1"):
+            if key in row:
+                r = row[key]
+                print(f"    {key}: " + ("not within project_at" if r is None else
+                      f"{r['steps']} steps {r['seconds']:.2f}s roundness {r['roundness']:.2g} "
+                      f"(from {r['roundness_before']:.3g}; projection moved angles "
+                      f"{r['projection_angle_change_mean']:.3f} deg mean) angle distortion "
+                      f"{r['angle_distortion_mean']:.2f}/{r['angle_distortion_max']:.1f} min angle "
+                      f"{r['min_angle_after']:.2f} W/4pi-1 {r['w_excess']:.3g}"), flush=True)
+        if "time_ratio_to_round" in row:
+            print(f"    time to round flow/cMCF {row['time_ratio_to_round']:.3g}", flush=True)
+        if "profile_step" in row:
+            print("    profile of one step:", row["profile_step"], flush=True)
         write(results, Path(args.out))
         if name == "crane_spot.obj" and args.encode:
             t = time.perf_counter()
@@ -139,7 +218,10 @@ def main():
             centre, radius = _best_sphere(np.asarray(path.vertices[-1]))
             sph = SphereResult(vertices=path.vertices[-1], centre=centre, radius=radius,
                                roundness=float(path.roundness[-1]),
-                               willmore_excess=fl["w_excess"][-1], converged=False, path=path)
+                               flow_roundness=float(path.roundness[-1]),
+                               willmore_excess=fl["w_excess"][-1], steps=path.steps,
+                               projected=False, angle_change_mean=0.0, angle_change_max=0.0,
+                               converged=False, path=path)
             encode_spot(mesh, sph, False, results, args.out)
             sphere = path.mesh
             # the reachable case: a spin transformation of the flowed sphere, encoded back

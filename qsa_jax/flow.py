@@ -1,4 +1,4 @@
-"""Conformal curvature flow and the conformal shape space of closed genus-0 meshes (Ch. 3.4).
+"""Conformal curvature flow of closed surfaces, and the conformal shape space of spheres (Ch. 3.4).
 
 Willmore flow in curvature space (Crane, Pinkall & Schröder 2013, the thesis' ref. [4]): every
 step is one spin transformation (:func:`qsa_jax.spin_transform`, Eqs. 4.4–4.8) whose curvature
@@ -15,11 +15,19 @@ the constant-mean-curvature (CMC) flow of the paper's Sec. 6. Conventions: ``H``
 cotangent mean curvature of :func:`qsa_jax.geometry.mean_curvature` (positive on an outward
 sphere, ``H = 1/R``), ``W = Σ_i H_i² A_i`` with barycentric areas, so ``W(sphere) → 4π``.
 
-Closing projection (genus 0): ρ is made M_V-orthogonal to ``{1, N_x, N_y, N_z}``
+Closing projection: ρ is made M_V-orthogonal to ``{1, N_x, N_y, N_z}``
 (:func:`qsa_jax.spin.normalize_rho` with ``normalize="project"``); on a closed genus-0 surface
 this removes, to first order, the changes that would open the surface, and the constant (a
-pure scaling). The hook takes the mesh, so a genus-g closing condition (periods of the
-transformed edge 1-form) can replace it without touching the flow.
+pure scaling). On a closed surface of genus g > 0 ρ is also projected onto the null space of
+the linearised periods of the transformed edge 1-form around the 2g homology generators, and
+chord steps remove what is left at second order (:func:`qsa_jax._closing.closing_projection`);
+each step's remaining period defect is in :attr:`FlowPath.period_defect`.
+
+Round: the discrete W of an irregular mesh is not minimised on a sphere (the cotangent H of a
+mesh lying on a sphere varies from vertex to vertex), so the flow stalls a few 1e-3 from round.
+:func:`to_sphere` therefore flows until the roundness is ≤ ``project_at`` and then puts the
+vertices onto the best-fit sphere (:func:`sphere_projection`), one step that moves corner angles
+by hundredths of a degree on average (docs/flow.md).
 
 Shape space (Ch. 3.4, Eq. 3.10, Fig. 3.3): :func:`to_sphere` flows a mesh until it is round,
 :func:`from_sphere` spin-transforms the sphere back, :func:`encode` returns ``(sphere, ρ)`` by
@@ -503,7 +511,12 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
             progress(Progress("flow", f"tau={tau:.3g} roundness={rows['roundness'][-1]:.3g}",
                               step=k, seconds=rows["seconds"][-1], value=w_new / (4 * np.pi)))
         if adaptive:
-            tau = min(tau * growth, tau_max)
+            # grow only if the residual, extrapolated linearly in τ, stays admissible: an
+            # attempt that the residual rule rejects costs a whole spin transform (armadillo:
+            # one rejection per step with unconditional growth)
+            grown = min(tau * growth, tau_max)
+            if rows["residual"][-1] * grown / tau <= max_residual:
+                tau = grown
 
     converged = done()
     dist = np.asarray(rows["dist"])
@@ -579,7 +592,8 @@ def willmore_flow(
         ``True``: a step that would raise W or fold the mesh is retried with ``τ/2`` (down to
         ``tau_min``, or after three failed solves in a row, then :class:`FoldError` /
         :class:`FlowError`); after an accepted step τ grows
-        by ``growth`` up to ``tau_max`` (default ``tau``: τ only backs off and recovers; a
+        by ``growth`` up to ``tau_max`` if the step's residual times ``growth`` is at most
+        ``max_residual`` (default ``tau``: τ only backs off and recovers; a
         larger cap was measured to raise W, docs/flow.md). ``False``: fixed τ; a folding or
         non-finite step raises.
     max_residual : float
