@@ -40,8 +40,9 @@ from _cmcf import cmcf, sphere_deviation  # noqa: E402
 
 DATA = Path(os.environ.get("QSA_SHARED_DATA", ROOT.parent / "shared" / "data"))
 OUT = ROOT / "benchmarks" / "results" / "bench_flow.json"
+# every closed genus-0 shared mesh but igea (134k vertices: beyond this machine's budget)
 MESHES = ["crane_spot.obj", "crane_blub.obj", "stanford_bunny_closed.off", "tosca_wolf0.off",
-          "stanford_armadillo.obj"]
+          "tosca_wolf1.off", "tosca_wolf2.off", "stanford_armadillo.obj"]
 
 
 def corner_angles_np(v, f):
@@ -57,10 +58,12 @@ def first_reach(roundness, seconds, target):
     return (None, None) if hit.size == 0 else (int(hit[0]), float(seconds[hit[0]]))
 
 
-def finish(v0, x, f, seconds_so_far, steps_so_far):
-    """Project a state onto its sphere (to_sphere's last step) and measure it."""
+def finish(mesh, x, seconds_so_far, steps_so_far):
+    """Project a state of ``mesh`` onto its sphere (to_sphere's last step) and measure it."""
+    v0, f = np.asarray(mesh.vertices), mesh.faces
+    state = mesh.with_vertices(x)
     t = time.perf_counter()
-    proj = sphere_projection(qsa.Mesh(x, f, validate=False))
+    proj = sphere_projection(state)
     y = np.asarray(proj.vertices)
     dt = time.perf_counter() - t
     ang = np.abs(corner_angles_np(y, f) - corner_angles_np(v0, f))
@@ -70,7 +73,7 @@ def finish(v0, x, f, seconds_so_far, steps_so_far):
                 np.abs(corner_angles_np(y, f) - corner_angles_np(x, f)).mean()),
             "angle_distortion_mean": float(ang.mean()), "angle_distortion_max": float(ang.max()),
             "min_angle_after": float(corner_angles_np(y, f).min()),
-            "w_excess": float(willmore_energy(qsa.Mesh(y, f, validate=False))) / (4 * np.pi) - 1}
+            "w_excess": float(willmore_energy(mesh.with_vertices(y))) / (4 * np.pi) - 1}
 
 
 def profile_step(mesh):
@@ -142,9 +145,9 @@ def run(name, flow_steps, cmcf_steps, project_at):
     # (the flow's prefix is exactly to_sphere's flow: same options, stopped at project_at)
     row["project_at"] = project_at
     k, tk = first_reach(r_flow, np.asarray(path.seconds), project_at)
-    row["flow_round"] = None if k is None else finish(v0, np.asarray(path.vertices[k]), f, tk, k)
+    row["flow_round"] = None if k is None else finish(mesh, np.asarray(path.vertices[k]), tk, k)
     k, tk = first_reach(r_cm, cm["seconds"], project_at)
-    row["cmcf_round"] = None if k is None else finish(v0, cm["vertices"][k], f, tk, k)
+    row["cmcf_round"] = None if k is None else finish(mesh, cm["vertices"][k], tk, k)
     if row["flow_round"] and row["cmcf_round"]:
         row["time_ratio_to_round"] = row["flow_round"]["seconds"] / row["cmcf_round"]["seconds"]
     if row["flow_round"] is None and mesh.n_vertices < 10000:
@@ -154,7 +157,7 @@ def run(name, flow_steps, cmcf_steps, project_at):
                               round_tol=project_at)
         k, tk = first_reach(np.asarray(loose.roundness), np.asarray(loose.seconds), project_at)
         row["flow_round_max_residual_0.1"] = None if k is None else dict(
-            finish(v0, np.asarray(loose.vertices[k]), f, tk, k), tau=np.asarray(loose.tau).tolist(),
+            finish(mesh, np.asarray(loose.vertices[k]), tk, k), tau=np.asarray(loose.tau).tolist(),
             rejected=loose.rejected, poisson_residual_max=float(np.max(np.asarray(loose.residual))))
         row["flow_round_max_residual_0.1_total_seconds"] = time.perf_counter() - t
     if mesh.n_vertices > 20000:

@@ -52,6 +52,7 @@ from . import quaternion as quat
 from ._options import Progress, progress_callback
 from .fit import fit_curvature_potential
 from .geometry import (
+    apply_cotan_laplacian,
     corner_angles,
     cotan_laplacian_values,
     face_areas,
@@ -177,6 +178,17 @@ def _tangent_frames(y, centre):
 _PROJECTION = ("radial", "dirichlet")
 
 
+@jax.jit
+def _projection_checks(mesh: Mesh, x, y, centre):
+    """Relative Dirichlet energy of the displacement, and the faces of y facing inward."""
+    d = y - x
+    energy = jnp.sum(d * apply_cotan_laplacian(mesh, d)) / jnp.sum(
+        x * apply_cotan_laplacian(mesh, x - jnp.mean(x, 0)))
+    normals = face_normals(mesh.with_vertices(y))
+    outward = jnp.sum(normals * (jnp.mean(y[mesh.faces], axis=1) - centre), axis=1)
+    return energy, jnp.sum(outward <= 0.0)
+
+
 def sphere_projection(mesh: Mesh, *, solver: str = "radial", centre=None, radius=None,
                       max_steps: int = 10, tol: float = 1e-12,
                       backend: str | None = None) -> SphereProjection:
@@ -238,15 +250,12 @@ def sphere_projection(mesh: Mesh, *, solver: str = "radial", centre=None, radius
         if float(jnp.max(jnp.linalg.norm(move, axis=1))) <= tol * radius:
             converged = True
             break
-    normals = face_normals(mesh.with_vertices(y))
-    outward = jnp.sum(normals * (jnp.mean(y[mesh.faces], axis=1) - centre), axis=1)
-    flips = int(jnp.sum(outward <= 0.0))
+    energy, flips = _projection_checks(mesh, x, y, centre)
+    flips = int(flips)
     if flips:
         raise FoldError(f"sphere projection: {flips} triangle(s) face inward; the mesh is too far "
                         f"from round (roundness {roundness(x):.3g}): flow it further first")
-    d = y - x
-    energy = float(jnp.sum(d * apply_c(d)) / jnp.sum(x * apply_c(x - jnp.mean(x, 0))))
-    return SphereProjection(vertices=y, centre=centre, radius=radius, energy=energy,
+    return SphereProjection(vertices=y, centre=centre, radius=radius, energy=float(energy),
                             steps=steps, converged=converged)
 
 
