@@ -77,7 +77,10 @@ def finish(mesh, x, seconds_so_far, steps_so_far):
 
 
 def profile_step(mesh):
-    """Seconds per stage of one flow step's spin transform on ``mesh`` (already compiled)."""
+    """Seconds per stage of one flow step's spin transform on ``mesh`` (call once to compile).
+
+    The stages run one after another here (``progress=``), not as the flow's one compiled
+    program, so their sum is above a flow step's spin time; the shares are what it shows."""
     stages = {}
     qsa.linalg.reset_counters()
     rho = _closing_projection(mesh, -0.125 * mean_curvature(mesh))
@@ -150,7 +153,8 @@ def run(name, flow_steps, cmcf_steps, project_at):
     row["cmcf_round"] = None if k is None else finish(mesh, cm["vertices"][k], tk, k)
     if row["flow_round"] and row["cmcf_round"]:
         row["time_ratio_to_round"] = row["flow_round"]["seconds"] / row["cmcf_round"]["seconds"]
-    if row["flow_round"] is None and mesh.n_vertices < 10000:
+    if (row["flow_round"] is None or row["flow_round"]["steps"] > flow_steps) \
+            and mesh.n_vertices < 10000:
         # the thin-part case (bunny ears): a looser residual rule lets τ grow
         t = time.perf_counter()
         loose = willmore_flow(mesh, max_steps=flow_steps, tol=None, max_residual=0.1,
@@ -161,7 +165,8 @@ def run(name, flow_steps, cmcf_steps, project_at):
             rejected=loose.rejected, poisson_residual_max=float(np.max(np.asarray(loose.residual))))
         row["flow_round_max_residual_0.1_total_seconds"] = time.perf_counter() - t
     if mesh.n_vertices > 20000:
-        row["profile_step"] = profile_step(path.frame(1))
+        profile_step(path.frame(1))  # compiles the staged (non-fused) pipeline
+        row["profile_step"] = profile_step(path.frame(2))
     return mesh, path, row
 
 
