@@ -167,7 +167,7 @@ def _angle_change(a, b):
     return np.degrees(np.abs(np.asarray(corner_angles(a)) - np.asarray(corner_angles(b))))
 
 
-def test_to_sphere_is_round_to_1e4(bumpy):
+def test_to_sphere_is_round_to_1e4():
     s = to_sphere(_bumpy(3), max_steps=10)
     flow_only = s.path.mesh
     assert s.converged and s.projected and s.steps <= 10
@@ -192,7 +192,7 @@ def test_sphere_projection_solvers():
         assert np.max(np.abs(np.asarray(p.vertices) - np.asarray(on.vertices))) < 1e-10
     # a nearly round mesh: both put it on the sphere; the Dirichlet one minimises the cotangent
     # energy of the displacement, so it is below the radial one's (SciPy cotangent matrix)
-    near = flowed_mesh = willmore_flow(_bumpy(2), max_steps=4, tol=None).mesh
+    near = willmore_flow(_bumpy(2), max_steps=4, tol=None).mesh
     cm = _cmcf()
     C = cm.cotan_matrix(np.asarray(near.vertices), np.asarray(near.faces))
     energies = {}
@@ -200,7 +200,7 @@ def test_sphere_projection_solvers():
         p = sphere_projection(near, solver=solver)
         y = np.asarray(p.vertices)
         assert _sphere_fit(y) < 1e-12
-        d = y - np.asarray(flowed_mesh.vertices)
+        d = y - np.asarray(near.vertices)
         energies[solver] = float(np.sum(d * (C @ d)))
     assert p.converged and p.steps <= 10
     assert energies["dirichlet"] < energies["radial"]
