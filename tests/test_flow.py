@@ -88,6 +88,7 @@ def test_flow_decreases_willmore_and_rounds(bumpy, flowed):
     assert float(flowed.angle_distortion_mean[-1]) < 5.0
     assert float(flowed.min_angle[-1]) > 0.5 * float(flowed.min_angle[0])
     assert np.all(np.asarray(flowed.residual) < 0.05)
+    assert np.all(np.asarray(flowed.period_defect) == 0.0)  # a sphere has no cycles
     # area preserved (the default): the spin's placement keeps the input's total area
     from qsa_jax.geometry import face_areas
     a0 = float(face_areas(bumpy).sum())
