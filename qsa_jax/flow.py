@@ -895,7 +895,10 @@ def encode(mesh: Mesh, *, sphere=None, max_steps: int = 0, continuation: bool = 
         raise MeshError("the sphere must have the mesh's connectivity (identical faces)")
     targets = [mesh.vertices]
     if continuation and isinstance(sphere, SphereResult):
-        targets = list(sphere.path.vertices[-2:0:-1]) + targets
+        # from the source back along the flow: the flow's last state is the source itself
+        # unless to_sphere projected it onto the sphere
+        last = -1 if sphere.projected else -2
+        targets = list(sphere.path.vertices[last:0:-1]) + targets
     init, steps, solver = "half_density", 0, "newton"
     for k, target in enumerate(targets):
         # max_steps = 0: Newton alone (up to 20 steps); else Levenberg–Marquardt continues
