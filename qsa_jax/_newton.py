@@ -59,6 +59,7 @@ class DampedNormalEquations:
 
     def __init__(self):
         self._pattern = None
+        self._structure_of = None  # (indptr, indices) of the J the pattern was built for
 
     def linearize(self, J: sp.spmatrix, r: np.ndarray, rows: np.ndarray | None = None,
                   row_values: np.ndarray | None = None, damping: np.ndarray | None = None):
@@ -68,25 +69,43 @@ class DampedNormalEquations:
         out heavily weighted constraint rows that would otherwise freeze their columns; then
         ``1e-9 diag(JᵀJ)`` is added to every pivot as well.
         """
-        J = sp.csr_matrix(J)
+        J = sp.csr_matrix(J, copy=True)
+        J.sum_duplicates()
         n = J.shape[1]
         self._rows = np.zeros((0, n)) if rows is None else np.atleast_2d(rows)
         values = np.zeros(0) if row_values is None else np.atleast_1d(row_values)
         self._g = J.T @ np.asarray(r) + self._rows.T @ values
-        normal = (J.T @ J).tocoo()
-        p = self._pattern
-        if p is None or not (np.array_equal(p.rows, normal.row)
-                             and np.array_equal(p.cols, normal.col)):
-            self._pattern = linalg.SparsePattern(normal.row, normal.col, normal.shape)
-            self._on_diagonal = np.flatnonzero(normal.row == normal.col)
-            self._diagonal_index = normal.row[self._on_diagonal]
-        self._normal = normal.data
-        diagonal = normal.data[self._on_diagonal]
+        known = self._structure_of
+        if known is None or not (np.array_equal(known[0], J.indptr)
+                                 and np.array_equal(known[1], J.indices)):
+            self._set_pattern(J)
+        # SciPy's product drops entries that cancel to exactly 0: scatter into the structural
+        # pattern of JᵀJ (fixed while J's is), so the factor's analysis is reused every step
+        normal = (J.T @ J).tocsr()
+        normal.sort_indices()
+        row_of = np.repeat(np.arange(n), np.diff(normal.indptr))
+        self._normal = np.zeros(len(self._keys))
+        self._normal[np.searchsorted(self._keys, row_of * n + normal.indices)] = normal.data
+        diagonal = self._normal[self._on_diagonal]
         self._damping = (diagonal if damping is None
                          else np.asarray(damping)[self._diagonal_index])
         # with a custom metric, a relative floor on every pivot: heavily weighted rows make
         # JᵀJ too ill-conditioned for Cholesky in floating point otherwise
         self._floor = 0.0 if damping is None else 1e-9 * diagonal
+
+    def _set_pattern(self, J: sp.csr_matrix):
+        """The structural pattern of ``JᵀJ`` (entries that may cancel included)."""
+        ones = sp.csr_matrix((np.ones(J.nnz), J.indices, J.indptr), shape=J.shape)
+        normal = (ones.T @ ones).tocoo()  # positive terms: nothing cancels
+        n = J.shape[1]
+        self._keys = normal.row.astype(np.int64) * n + normal.col
+        order = np.argsort(self._keys)
+        self._keys = self._keys[order]
+        rows, cols = normal.row[order], normal.col[order]
+        self._pattern = linalg.SparsePattern(rows, cols, normal.shape)
+        self._on_diagonal = np.flatnonzero(rows == cols)
+        self._diagonal_index = rows[self._on_diagonal]
+        self._structure_of = (J.indptr.copy(), J.indices.copy())
 
     def step(self, mu: float) -> np.ndarray:
         """The damped step δ for damping ``mu`` (relative to the diagonal of ``JᵀJ``)."""

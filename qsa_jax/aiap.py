@@ -76,6 +76,7 @@ from jaxtyping import Array, Float
 from . import linalg
 from . import quaternion as quat
 from ._newton import DampedNormalEquations, spin_eigen_defect
+from .linalg._solve import host_factor as linalg_host_factor
 from ._sparse_jacobian import VertexLocalJacobian
 from ._options import Progress, progress_callback, renamed
 from ._patterns import scalar_pattern, vertex_pattern
@@ -486,7 +487,9 @@ def _relative(mesh, z, ref, mean_free):
 
 
 _FORMULATIONS = ("potential", "sphere")
-_SOLVERS = {"potential": ("lbfgs", "newton"), "sphere": ("lbfgs",)}
+_SOLVERS = {"potential": ("newton_cg", "lbfgs", "newton"), "sphere": ("lbfgs",)}
+# relative residual of the inner CG of "newton_cg" (an inexact Gauss–Newton step)
+_CG_TOL = 0.05
 
 
 @linalg.error_boundary
@@ -594,7 +597,8 @@ def aiap_spin_transform(
         raise ValueError(f"normalize must be 'mean' or 'none', not {normalize!r}")
     if weight is None:
         weight = 10.0 if formulation == "potential" else 1.0
-    defaults = {"newton": (1e-6, 30), "lbfgs": (1e-7, 300), "sphere": (1e-9, 500)}
+    defaults = {"newton_cg": (1e-3, 30), "newton": (1e-6, 30), "lbfgs": (1e-7, 300),
+                "sphere": (1e-9, 500)}
     key = "sphere" if formulation == "sphere" else solver
     tol = defaults[key][0] if tol is None else tol
     max_steps = defaults[key][1] if max_steps is None else max_steps
@@ -625,7 +629,10 @@ def aiap_spin_transform(
         else:
             rho0 = check_rho(mesh, init)
         options = dict(spin_options or {})
-        if solver == "newton":
+        if solver == "newton_cg":
+            run = _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, float(tol),
+                                             int(max_steps), _CG_TOL, progress)
+        elif solver == "newton":
             run = _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                           int(max_steps), float(eigen_weight), options, progress)
         else:
@@ -903,6 +910,240 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
                 evaluations=evaluations, converged=reason in ("energy", "line_search"),
                 reason=reason, history=history, seconds=time.perf_counter() - start,
                 spin_vertices=np.asarray(spin_vertices))
+
+
+# -- "potential" by reduced Gauss–Newton in ρ′ alone, matrix-free CG ------------------------------
+def _left_projector(lam, mass, x):
+    """``Q x = x − λ Σ_j m_j λ̄_j x_j``: remove the M-orthogonal part along ``{λ s : s ∈ ℍ}``."""
+    s = jnp.sum(mass[:, None] * quat.multiply(quat.conjugate(lam), x), axis=0)
+    return x - quat.multiply(lam, s[None])
+
+
+def _right_projector(lam, mass, y):
+    """``Qᵀ y = y − M λ Σ_j λ̄_j y_j`` (Qᵀ of :func:`_left_projector`)."""
+    s = jnp.sum(quat.multiply(quat.conjugate(lam), y), axis=0)
+    return y - mass[:, None] * quat.multiply(lam, s[None])
+
+
+@jax.jit
+def _eigen_state(mesh: Mesh, rho, x0):
+    """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``, and
+    ``u = log |λ|²``."""
+    values = spin_matrix_blocks(mesh, rho)
+    lam, gamma, info = linalg.smallest_eigenpair(vertex_pattern(mesh.topology), values,
+                                                 vertex_areas(mesh), x0=x0)
+    return values, lam, gamma, jnp.log(jnp.sum(lam**2, axis=1)), info.residual
+
+
+@jax.jit
+def _shifted_values(mesh: Mesh, values, gamma):
+    """Blocks of ``E − σ M_V`` with σ just below γ: positive definite, and on λ's complement
+    its inverse is ``(E − γ M_V)⁺`` up to a relative ``(γ − σ)/(γ_j − γ)``, γ − σ = 10⁻⁶γ."""
+    mass = vertex_areas(mesh)
+    floor = 1e-8 * jnp.mean(values[_diagonal_entries(mesh.topology), 0]) / jnp.mean(mass)
+    sigma = gamma - jnp.maximum(1e-6 * jnp.abs(gamma), floor)
+    return values.at[_diagonal_entries(mesh.topology), 0].add(-sigma * mass)
+
+
+@jax.jit
+def _face_rho_jacobian(mesh: Mesh, rho, lam):
+    """Per face t, ``∂(E(ρ′)λ)_{t_a} / ∂ρ′_{t_b}`` (F, 3, 3, 4): the face's term of ``E = A†M_F A``.
+
+    ``A = D − R(ρ′)`` (Eq. 4.2, 4.3) gives the face residual ``r_t = Σ_b (d_tb λ_b − ρ′_b λ_b/3)``
+    and ``(Eλ)_a = Σ_{t∋a} A_t (d̄_ta − ρ′_a/3) r_t``, so
+    ``∂_{ρ′_b} = −(A_t/3) [(d̄_ta − ρ′_a/3) λ_b + δ_ab r_t]``.
+    """
+    d = _dirac_face_blocks(mesh)  # (F, 3, 4)
+    lf = lam[mesh.faces]
+    rf = rho[mesh.faces]
+    r = _face_residual(mesh, lam, rho)  # (F, 4)
+    term = quat.multiply(quat.conjugate(d)[:, :, None], lf[:, None]) \
+        - (rf[:, :, None, None] / 3.0) * lf[:, None]
+    term = term + jnp.eye(3)[None, :, :, None] * r[:, None, None]
+    return -(face_areas(mesh) / 3.0)[:, None, None, None] * term
+
+
+@functools.lru_cache(maxsize=8)
+def _rho_jacobian_layout(topology):
+    """CSR layout of ``B = ∂(Eλ)/∂ρ′`` (4V × V) and where each face entry is summed into it."""
+    faces = np.asarray(topology.faces)
+    V = topology.n_vertices
+    a = faces[:, :, None, None]  # row vertex
+    b = faces[:, None, :, None]  # column vertex
+    k = np.arange(4)[None, None, None, :]
+    rows = np.broadcast_to(4 * a + k, (len(faces), 3, 3, 4)).ravel()
+    cols = np.broadcast_to(b, (len(faces), 3, 3, 4)).ravel()
+    keys, inverse = np.unique(rows.astype(np.int64) * V + cols, return_inverse=True)
+    indptr = np.searchsorted(keys // V, np.arange(4 * V + 1))
+    return inverse, (keys % V).astype(np.int32), indptr.astype(np.int32), len(keys)
+
+
+class _GaussNewtonSystem:
+    """The Gauss–Newton matrix of (P) at ρ′, matrix-free, on the host.
+
+    ``J = d log|λ|²/dρ′ = −2 diag(1/|λ|²) Λᵀ K B``: ``B = ∂(E(ρ′)λ)/∂ρ′`` (sparse, from
+    :func:`_face_rho_jacobian`) and ``K = Q (E − σM_V)⁻¹ Qᵀ``, the implicit derivative of
+    ``E λ = γ M_V λ`` (Eq. 4.4) on λ's complement (``Q`` removes ``{λs : s ∈ ℍ}``; the δγ and
+    normalisation terms lie in that span, which log|λ|² up to its mean ignores), with
+    ``σ`` just below γ so that ``E − σM_V`` is positive definite and factored once. Each product
+    ``J v`` or ``Jᵀ y`` is one back-substitution.
+    """
+
+    def __init__(self, mesh: Mesh, rho, lam, gamma, values, c: float, mean_free: bool):
+        backend = linalg.get_backend(None)
+        if not backend.on_host:
+            raise ValueError("solver='newton_cg' needs a factorisation back end (CHOLMOD or "
+                             "SuperLU); use solver='lbfgs' with backend='jax'")
+        self.V = mesh.n_vertices
+        self.mass = np.asarray(vertex_areas(mesh))
+        self.lam = np.asarray(lam)
+        self.lam2 = np.sum(self.lam**2, axis=1)
+        self.c, self.mean_free = c, mean_free
+        inverse, indices, indptr, nnz = _rho_jacobian_layout(mesh.topology)
+        data = np.bincount(inverse, weights=np.asarray(_face_rho_jacobian(mesh, rho, lam)).ravel(),
+                           minlength=nnz)
+        self.B = sp.csr_matrix((data, indices, indptr), shape=(4 * self.V, self.V))
+        shifted = np.asarray(_shifted_values(mesh, values, gamma))
+        self._factor = linalg_host_factor(backend, vertex_pattern(mesh.topology), shifted)
+
+    def _k(self, x):
+        lam, m = self.lam, self.mass
+        s = np.sum(quat.multiply(quat.conjugate(lam), x), axis=0)
+        x = x - m[:, None] * quat.multiply(lam, s[None])  # Qᵀ
+        y = linalg.complex_to_quaternion(self._factor.solve(linalg.quaternion_to_complex(x)))
+        s = np.sum(m[:, None] * quat.multiply(quat.conjugate(lam), y), axis=0)
+        return y - quat.multiply(lam, s[None])  # Q
+
+    def dlam(self, v):
+        """``δλ = −K B v``."""
+        return -self._k((self.B @ v).reshape(self.V, 4))
+
+    def jv(self, v):
+        return 2.0 * np.sum(self.lam * self.dlam(v), axis=1) / self.lam2
+
+    def jtv(self, y):
+        return -(self.B.T @ self._k((2.0 * y / self.lam2)[:, None] * self.lam).ravel())
+
+    def _centre(self, x):
+        return x - self.mass @ x / self.mass.sum()
+
+    def gradient(self, u, z):
+        """Half the gradient of (P): ``Jᵀ M P u / Σm + c M Π z``, ``z = ρ′ − ρ``."""
+        m = self.mass
+        z = self._centre(z) if self.mean_free else z
+        return self.jtv(m * self._centre(np.asarray(u))) / m.sum() + self.c * m * z
+
+    def hessian(self, v, mu: float = 0.0):
+        """``(JᵀMPJ/Σm + c ΠᵀM_VΠ + μ c M_V) v``."""
+        m = self.mass
+        pv = self._centre(v) if self.mean_free else v
+        return self.jtv(m * self._centre(self.jv(v))) / m.sum() + self.c * m * (pv + mu * v)
+
+
+def _pcg(apply, b, inverse_diagonal, rtol, max_steps):
+    """Preconditioned CG for ``apply(x) = b`` (SPD), from 0, to relative residual ``rtol``."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = inverse_diagonal * r
+    p = z.copy()
+    rz = r @ z
+    target = rtol * np.sqrt(rz)
+    steps = 0
+    while steps < max_steps and np.sqrt(max(rz, 0.0)) > target:
+        hp = np.asarray(apply(p))
+        curvature = p @ hp
+        if not curvature > 0:
+            break
+        alpha = rz / curvature
+        x += alpha * p
+        r -= alpha * hp
+        z = inverse_diagonal * r
+        rz, rz_old = r @ z, rz
+        p = z + (rz / rz_old) * p
+        steps += 1
+    return x, steps
+
+
+def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
+                               progress):
+    """Levenberg–Marquardt on (P) in ρ′ alone: each step a matrix-free CG on the Gauss–Newton
+    system (Jacobian of log|λ|² by implicit differentiation, one factor of the shifted E per
+    step), every trial an exact eigensolve started from the linearised eigenvector."""
+    start = time.perf_counter()
+    m = vertex_areas(mesh)
+    mass = np.asarray(m)
+    ref = float(_misfit(mesh, rho_t, jnp.zeros_like(rho_t), mean_free))
+    c = weight / (ref if ref > 0 else 1.0)
+
+    def objective(rho, u):
+        z = np.asarray(rho - rho_t)
+        if mean_free:
+            z = z - mass @ z / mass.sum()
+        pu = np.asarray(u) - mass @ np.asarray(u) / mass.sum()
+        energy = float(mass @ pu**2 / mass.sum())
+        misfit = float(mass @ z**2) / (ref if ref > 0 else 1.0)
+        return energy + weight * misfit, energy, misfit
+
+    def evaluate(rho, x0):
+        values, lam, gamma, u, _ = _eigen_state(mesh, rho, x0)
+        f, energy, misfit = objective(rho, u)
+        return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
+                    misfit=misfit)
+
+    state = evaluate(jnp.asarray(rho0), jnp.zeros((mesh.n_vertices, 4)))
+    history = [(0, time.perf_counter() - start, state["f"])]
+    if progress:
+        progress(Progress("aiap", "step", step=0, seconds=history[-1][1], value=state["f"]))
+    # trust radius on ‖δ‖_{M_V}: Gauss–Newton steps past it can jump to another eigenvector branch
+    radius = float(np.sqrt(ref)) if ref > 0 else 1.0
+    mu, reason, steps, evaluations, cg_total = 1e-3, "max_steps", 0, 1, 0
+    for steps in range(1, max_steps + 1):
+        system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
+                                    state["values"], c, mean_free)
+        g = system.gradient(state["u"], np.asarray(state["rho"] - rho_t))
+        delta, cg_steps = _pcg(lambda v: system.hessian(v, mu), -g,
+                               1.0 / (c * (1.0 + mu) * mass), cg_tol, 50)
+        cg_total += cg_steps
+        norm = float(np.sqrt(mass @ delta**2))
+        if norm > radius:
+            delta *= radius / norm
+            norm = radius
+        predicted = -(2.0 * g @ delta + delta @ system.hessian(delta))  # model decrease of f
+        if predicted <= tol * state["f"]:  # the model sees nothing left to gain
+            reason, steps = "energy", steps - 1
+            break
+        lam_step = system.dlam(delta)
+        alpha, trial = 1.0, None
+        for _ in range(4):
+            trial = evaluate(state["rho"] + alpha * jnp.asarray(delta),
+                             jnp.asarray(system.lam + alpha * lam_step))
+            evaluations += 1
+            if trial["f"] < state["f"]:
+                break
+            alpha *= 0.25
+        if not trial["f"] < state["f"]:
+            reason, steps = "line_search", steps - 1
+            break
+        ratio = (state["f"] - trial["f"]) / max(predicted, 1e-300) if alpha == 1.0 else 0.0
+        if ratio > 0.75:
+            mu, radius = max(mu / 4, 1e-8), max(radius, 2.0 * norm)
+        elif ratio < 0.25:
+            mu, radius = min(mu * 4, 1e4), (0.5 if alpha == 1.0 else 1.0) * alpha * norm
+        decrease = (state["f"] - trial["f"]) / max(abs(state["f"]), 1e-300)
+        state = trial
+        history.append((steps, time.perf_counter() - start, state["f"]))
+        if progress:
+            progress(Progress("aiap", "step", step=steps, seconds=history[-1][1], value=state["f"]))
+        if decrease <= tol:
+            reason = "energy"
+            break
+    lam = state["lam"]
+    spin_vertices, _ = _integrate_lambda(mesh, lam, placement="area")
+    return dict(lam=lam, rho=state["rho"], objective=state["f"], energy=state["energy"],
+                misfit=state["misfit"], iterations=steps, evaluations=evaluations,
+                converged=reason in ("energy", "line_search"), reason=reason, history=history,
+                seconds=time.perf_counter() - start, spin_vertices=np.asarray(spin_vertices),
+                cg_steps=cg_total)
 
 
 def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_iter, mem,

@@ -24,11 +24,35 @@ the same CSC matrix, bit for bit.
 from __future__ import annotations
 
 import hashlib
+import threading
+from collections import OrderedDict
 
 import numpy as np
 import scipy.sparse as sp
 
 from ._quaternion import array_namespace
+
+
+# CSC layouts by digest, shared by equal patterns built anew (a solver that rebuilds its
+# pattern object every call, say): the layout is sorted once per pattern, not once per object.
+# Layouts of large systems are tens of MB, hence the small LRU.
+_STRUCTURES: OrderedDict = OrderedDict()
+_STRUCTURES_MAX = 8
+_STRUCTURES_LOCK = threading.Lock()
+
+
+def _shared_structure(digest: str, make):
+    with _STRUCTURES_LOCK:
+        hit = _STRUCTURES.get(digest)
+        if hit is not None:
+            _STRUCTURES.move_to_end(digest)
+            return hit
+    made = make()
+    with _STRUCTURES_LOCK:
+        _STRUCTURES[digest] = made
+        while len(_STRUCTURES) > _STRUCTURES_MAX:
+            _STRUCTURES.popitem(last=False)
+    return made
 
 
 def _index_array(a, name: str) -> np.ndarray:
@@ -290,11 +314,15 @@ class _PatternBase:
 
     def _structure(self, kind: str, bs: int, lower: bool, is_complex: bool):
         digest = _digest(self.digest, kind, lower)
-        partner = self.partners
-        if partner is not None:
-            return _PairedStructure(self.rows, self.cols, partner, self.shape[0], bs, lower, is_complex, digest)
-        coords = (self.rows, self.cols) if bs == 1 else _block_coords(self.rows, self.cols, bs)
-        return _Structure(*coords, bs * self.shape[0], lower, is_complex, digest)
+
+        def make():
+            partner = self.partners
+            if partner is not None:
+                return _PairedStructure(self.rows, self.cols, partner, self.shape[0], bs, lower, is_complex, digest)
+            coords = (self.rows, self.cols) if bs == 1 else _block_coords(self.rows, self.cols, bs)
+            return _Structure(*coords, bs * self.shape[0], lower, is_complex, digest)
+
+        return _shared_structure(digest, make)
 
 
 class SparsePattern(_PatternBase):
