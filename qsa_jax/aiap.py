@@ -76,6 +76,7 @@ from jaxtyping import Array, Float
 from . import linalg
 from . import quaternion as quat
 from ._newton import DampedNormalEquations, spin_eigen_defect
+from .linalg._cache import value_digest
 from .linalg._solve import host_factor as linalg_host_factor
 from ._sparse_jacobian import VertexLocalJacobian
 from ._options import Progress, progress_callback, renamed
@@ -1004,13 +1005,19 @@ class _GaussNewtonSystem:
                            minlength=nnz)
         self.B = sp.csr_matrix((data, indices, indptr), shape=(4 * self.V, self.V))
         shifted = np.asarray(_shifted_values(mesh, values, gamma))
-        self._factor = linalg_host_factor(backend, vertex_pattern(mesh.topology), shifted)
+        # looked up by key at every use: the cache may have recycled it in between
+        self._factor_args = (backend, vertex_pattern(mesh.topology), shifted)
+        self._key = value_digest(shifted)
+        self._factor()
+
+    def _factor(self):
+        return linalg_host_factor(*self._factor_args, key=self._key)
 
     def _k(self, x):
         lam, m = self.lam, self.mass
         s = np.sum(quat.multiply(quat.conjugate(lam), x), axis=0)
         x = x - m[:, None] * quat.multiply(lam, s[None])  # Qᵀ
-        y = linalg.complex_to_quaternion(self._factor.solve(linalg.quaternion_to_complex(x)))
+        y = linalg.complex_to_quaternion(self._factor().solve(linalg.quaternion_to_complex(x)))
         s = np.sum(m[:, None] * quat.multiply(quat.conjugate(lam), y), axis=0)
         return y - quat.multiply(lam, s[None])  # Q
 

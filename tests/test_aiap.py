@@ -440,3 +440,87 @@ def test_cli_path_writes_frames_and_a_strip(small, tmp_path):
     with pytest.raises(SystemExit) as usage:  # a usage error: one line from argparse, status 2
         main(args + ["--path", "1"])
     assert usage.value.code == 2
+
+
+# -- the reduced Gauss–Newton solver ("newton_cg", the default) -------------------------------------
+@pytest.fixture(scope="module")
+def reduced(small):
+    """The state of "newton_cg" at ρ′ = 3ρ on the small sphere, and a finite-difference oracle."""
+    mesh, rho = small
+    rho = aiap.normalize_rho(mesh, jnp.asarray(rho)) * 3.0
+    V = mesh.n_vertices
+
+    def u_of(r):  # log|λ(ρ′)|², each an independent cold eigensolve
+        return np.asarray(aiap._eigen_state(mesh, jnp.asarray(r), jnp.zeros((V, 4)))[3])
+
+    u = u_of(rho)
+    h = 1e-5
+    eye = np.eye(V)
+    dense_j = np.stack([(u_of(rho + h * e) - u_of(rho - h * e)) / (2 * h) for e in eye], 1)
+    values, lam, gamma, _, _ = aiap._eigen_state(mesh, rho, jnp.zeros((V, 4)))
+    return mesh, rho, u, dense_j, (values, lam, gamma), u_of
+
+
+def _centred(m, x):
+    return x - m @ x / m.sum()
+
+
+def test_newton_cg_jacobian_matches_finite_differences(reduced):
+    """J v = d log|λ|²/dρ′ · v by implicit differentiation against central differences of exact
+    eigensolves (up to the constant, which Var ignores), Jᵀ its adjoint, B = ∂(Eλ)/∂ρ′ against
+    JAX's own derivative of E(ρ′)λ."""
+    mesh, rho, u, dense_j, (values, lam, gamma), _ = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, 2.0, True)
+    rng = np.random.default_rng(3)
+    v, y = rng.standard_normal(mesh.n_vertices), rng.standard_normal(mesh.n_vertices)
+    ref = _centred(m, dense_j @ v)
+    np.testing.assert_allclose(_centred(m, system.jv(v)), ref, atol=1e-5 * np.abs(ref).max())
+    np.testing.assert_allclose(y @ system.jv(v), v @ system.jtv(y), rtol=1e-10)
+    _, de = jax.jvp(lambda r: aiap.spin_eigen_defect(mesh, r, lam, 0.0, geometry.vertex_areas(mesh)),
+                    (rho,), (jnp.asarray(v),))
+    np.testing.assert_allclose(system.B @ v, np.asarray(de).ravel(), atol=1e-12 * np.abs(de).max())
+
+
+def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
+    """The gradient of (P) against central differences of the objective, and the CG step
+    against a dense solve of the Gauss–Newton system built from the finite-difference J."""
+    mesh, rho, u, dense_j, (values, lam, gamma), u_of = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    rng = np.random.default_rng(4)
+    target = np.asarray(rho) + 0.3 * rng.standard_normal(mesh.n_vertices)
+    c = 2.0
+
+    def objective(r):
+        pu, pz = _centred(m, u_of(r)), _centred(m, r - target)
+        return m @ pu**2 / m.sum() + c * m @ pz**2
+
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, c, True)
+    g = system.gradient(u, np.asarray(rho) - target)
+    v = rng.standard_normal(mesh.n_vertices)
+    h = 1e-5
+    fd = (objective(np.asarray(rho) + h * v) - objective(np.asarray(rho) - h * v)) / (2 * h)
+    np.testing.assert_allclose(2 * g @ v, fd, rtol=1e-5)
+    P = np.eye(len(m)) - np.outer(np.ones(len(m)), m) / m.sum()  # M_V-weighted centring
+    mu = 1e-3
+    H = (dense_j.T @ P.T @ np.diag(m) @ P @ dense_j / m.sum() + c * P.T @ np.diag(m) @ P
+         + mu * c * np.diag(m))
+    step, _ = aiap._pcg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500)
+    ref = np.linalg.solve(H, -g)
+    np.testing.assert_allclose(step, ref, atol=1e-4 * np.abs(ref).max())
+
+
+def test_newton_cg_reaches_the_lbfgs_objective_in_few_steps(bumpy):
+    """The default solver ends where L-BFGS does (objective within 0.5 %, edge distortion not
+    2 % worse), in a fraction of its iterations; every iterate is exact (spin_vertices = the spin
+    transformation by ρ′)."""
+    mesh, rho = bumpy
+    cg = aiap_spin_transform(mesh, rho, weight=3.0)
+    lbfgs = aiap_spin_transform(mesh, rho, weight=3.0, solver="lbfgs")
+    print(f"newton_cg {cg.steps} steps {cg.objective:.6e}, lbfgs {lbfgs.steps} {lbfgs.objective:.6e}")
+    assert cg.solver == "newton_cg" and cg.converged
+    assert cg.objective <= 1.005 * lbfgs.objective
+    assert cg.steps <= lbfgs.steps / 2
+    assert cg.metrics["edge_mean"] <= 1.02 * lbfgs.metrics["edge_mean"]
+    again = spin_transform(mesh, cg.rho, normalize="none")
+    np.testing.assert_allclose(cg.spin_vertices, np.asarray(again.vertices), atol=1e-8)
