@@ -4,15 +4,18 @@ Everything in ONE run, with the plain spin transformation (one solve, compiled, 
 time unit measured in the same run (the machine is shared: ratios, not seconds, compare):
 
 1. wolf0 → wolf1 (TOSCA, unit radius, ρ = half-density difference, Eq. 3.6), w = 10:
-   formulation "potential" with ``solver="lbfgs"`` (the old default) and ``solver="newton"``
-   (joint Gauss–Newton); steps, time / plain spin, edge and area distortion
-   (qsa_jax.aiap.isometric_distortion) and RMS distance to the true pose (fit.shape_distance).
-   Each solver is run once before timing (compilation).
-2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff), against one solve.
+   formulation "potential" with ``solver="newton_cg"`` (reduced Gauss–Newton, the default),
+   ``"lbfgs"`` (the old default) and ``"newton"`` (joint Gauss–Newton); steps, time / plain
+   spin, edge and area distortion (qsa_jax.aiap.isometric_distortion) and RMS distance to the
+   true pose (fit.shape_distance). Each solver is run once before timing (compilation).
+   The plain spin is the median of 3 solves (each compiled, with a new ρ).
+2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
+   against one solve of the default solver.
 3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2 against linear
    vertex interpolation: edge distortion along the path, distance to the pose at t = 1.
-4. Armadillo (43k vertices, ρ = 3 sin(2πx) cos(2πy), unit radius; no true pose): both solvers
-   (``--armadillo-steps`` caps each), time / plain spin and distortion. ``--quick`` skips it.
+4. Armadillo (43k vertices, ρ = 3 sin(2πx) cos(2πy), unit radius; no true pose): the default
+   solver to convergence, the old ones capped (``--armadillo-steps``), time / plain spin and
+   distortion. ``--quick`` skips it.
 
 Writes benchmarks/results/bench_aiap.json. Run:  python benchmarks/bench_aiap.py [--quick]
 Needs ../shared/data; without it the script says so and exits 0.
@@ -48,11 +51,15 @@ def unit_radius(mesh: Mesh) -> Mesh:
     return Mesh(v / np.linalg.norm(v, axis=1).max(), mesh.topology)
 
 
-def plain_seconds(mesh, rho):
+def plain_seconds(mesh, rho, repeats=3):
+    """The unit: one plain spin transformation (compiled, new ρ), median of ``repeats``."""
     jax.block_until_ready(spin_transform(mesh, rho).vertices)  # compile
-    start = time.perf_counter()
-    out = jax.block_until_ready(spin_transform(mesh, np.asarray(rho) * (1 + 1e-6)))
-    return out, time.perf_counter() - start
+    times = []
+    for k in range(repeats):
+        start = time.perf_counter()
+        out = jax.block_until_ready(spin_transform(mesh, np.asarray(rho) * (1 + 1e-6 * (k + 1))))
+        times.append(time.perf_counter() - start)
+    return out, float(np.median(times))
 
 
 def distance(x, target):
@@ -72,10 +79,11 @@ def row(name, source, x, target, t_plain, **extra):
 
 
 def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
+    """Every "potential" solver; ``max_steps`` caps the old ones (not the default)."""
     rows = []
-    for solver in ("lbfgs", "newton"):
+    for solver in ("newton_cg", "lbfgs", "newton"):
         aiap_spin_transform(source, rho, weight=weight, solver=solver, max_steps=1)  # compile
-        cap = {} if max_steps is None else {"max_steps": max_steps}
+        cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
         res = aiap_spin_transform(source, rho, weight=weight, solver=solver, **cap)
         rows.append(row(solver, source, res.vertices, target, t_plain, steps=res.steps,
                         evaluations=res.evaluations, seconds=res.seconds, reason=res.reason,
@@ -106,7 +114,7 @@ def save(report):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="skip the armadillo")
-    ap.add_argument("--armadillo-steps", type=int, default=5)
+    ap.add_argument("--armadillo-steps", type=int, default=2)
     ap.add_argument("--resume", action="store_true",
                     help="keep the solver and trade-off sections of the existing JSON and run "
                          "the pose paths and the armadillo (their own plain-spin baselines)")
@@ -134,6 +142,8 @@ def main(argv=None):
     if not args.quick:
         armadillo_section(report, args.armadillo_steps)
     report["load_average_end"] = os.getloadavg()
+    print(f"load average at the start {report['load_average_start']}, at the end "
+          f"{report['load_average_end']}")
     report["total_seconds"] = time.perf_counter() - start
     out = save(report)
     print(f"\nload average {os.getloadavg()}; wrote {out} ({report['total_seconds']:.0f}s)")
@@ -149,7 +159,7 @@ def solver_section(report, wolf, rho, plain, t_plain):
                               "rows": rows}
     show(f"wolf0 → wolf1 (V={wolf[0].n_vertices}), plain spin {t_plain:.3f}s", rows)
     save(report)
-    return {r["solver"]: r for r in rows}["lbfgs"]["seconds"]  # the default solver
+    return {r["solver"]: r for r in rows}["newton_cg"]["seconds"]  # the default solver
 
 
 def tradeoff_section(report, wolf, rho, one, t_plain):
@@ -179,9 +189,9 @@ def paths_section(report, wolf):
               f" (linear interpolation {np.round(path.linear_edge_distortion, 4).tolist()}); "
               f"RMS to the pose at t=1 {path.target_distance:.4f}; steps "
               f"{path.steps.tolist()}, {path.seconds.sum():.1f}s")
-    report["paths"]["note"] = ("TOSCA cat0 → cat1 is not run: it has 2 boundary loops and "
-                               "the spin transformation needs closed surfaces (surfaces with "
-                               "boundary are a separate, not yet merged, issue).")
+    report["paths"]["note"] = ("TOSCA cat0 → cat1 is not run: it has 2 boundary loops; "
+                               "spin_transform accepts surfaces with boundary, but AIAP still "
+                               "requires closed genus-0 surfaces (docs/aiap.md).")
 
     save(report)
 

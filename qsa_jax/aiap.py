@@ -67,6 +67,7 @@ import os
 import time
 from typing import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -397,8 +398,7 @@ def isometric_distortion(source: Mesh, deformed) -> dict[str, float]:
 
 
 # -- the AIAP solver ------------------------------------------------------------------------------
-@dataclasses.dataclass
-class AIAPResult:
+class AIAPResult(eqx.Module):
     """Output of :func:`aiap_spin_transform`.
 
     Attributes
@@ -444,8 +444,8 @@ class AIAPResult:
     metrics: dict
     history: list
     seconds: float
-    spin_vertices: np.ndarray | None = dataclasses.field(repr=False, default=None)
-    topology: object = dataclasses.field(repr=False, default=None)
+    spin_vertices: np.ndarray | None = eqx.field(repr=False, default=None)
+    topology: object = eqx.field(repr=False, default=None, static=True)
 
     @property
     def mesh(self) -> Mesh:
@@ -1212,8 +1212,7 @@ def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_ite
 
 
 # -- the trade-off curve (Sec. 7.4, step 4) ---------------------------------------------------------
-@dataclasses.dataclass
-class Tradeoff:
+class Tradeoff(eqx.Module):
     """The trade-off of :func:`aiap_tradeoff`, one entry per weight (ascending).
 
     Attributes
@@ -1241,7 +1240,7 @@ class Tradeoff:
     steps: np.ndarray
     seconds: np.ndarray
     target_distance: np.ndarray
-    results: list = dataclasses.field(repr=False, default_factory=list)
+    results: list = eqx.field(repr=False, default_factory=list)
 
     @property
     def iterations(self) -> np.ndarray:
@@ -1320,8 +1319,7 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
 
 
 # -- pose paths: ρ(t) = t ρ, warm-started --------------------------------------------------------
-@dataclasses.dataclass
-class PosePath:
+class PosePath(eqx.Module):
     """The near-isometric pose path of :func:`aiap_path`, one entry per t (ascending).
 
     Attributes
@@ -1348,7 +1346,7 @@ class PosePath:
     linear_edge_distortion: np.ndarray
     linear_area_distortion: np.ndarray
     target_distance: float
-    results: list = dataclasses.field(repr=False, default_factory=list)
+    results: list = eqx.field(repr=False, default_factory=list)
 
     def to_dict(self) -> dict:
         """JSON-friendly dict of the per-frame numbers (without vertices and results)."""

@@ -549,7 +549,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="weight of the ρ misfit (> 0)")
     c.add_argument("--formulation", choices=("potential", "sphere"),
                    help="exact spin transformations (potential, default) or unit λ (sphere)")
-    c.add_argument("--solver", choices=("newton", "lbfgs"), help="default: lbfgs")
+    c.add_argument("--solver", choices=("newton_cg", "lbfgs", "newton"),
+                   help="potential: newton_cg (default, reduced Gauss–Newton), lbfgs or newton (joint)")
     c.add_argument("--path", type=_number(int, 2), metavar="N",
                    help="pose path: N frames t = 0..1 (OUT_000.ext ...) and a PNG strip OUT_path.png")
     overwrite(c)
