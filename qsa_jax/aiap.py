@@ -15,9 +15,19 @@ integrable spin transformation (ρ′-valid by construction, Def. 7.1); the firs
 spread of the conformal factor ``|λ|⁴`` (Thm 3.2: constant iff isometric up to scale) and
 replaces ``‖|λ|_el − 1‖`` of (7.3) by its scale-free form. ``Π`` removes the M_V-weighted
 mean: the constant that the eigenvalue γ absorbs (footnote 24) is free. ``w`` is the trade-off
-of step 4 (:func:`aiap_tradeoff`). Two solvers (``solver=``):
+of step 4 (:func:`aiap_tradeoff`). Three solvers (``solver=``):
 
-* ``"lbfgs"`` (default): ``optimistix.LBFGS`` on the half-density change ``√(M_V) ρ′``
+* ``"newton_cg"`` (default): Levenberg–Marquardt on (P) in ρ′ alone. (P) is a sum of squares
+  ``‖√(M_V/Σm) P u‖² + c‖√M_V Π(ρ′ − ρ)‖²`` with ``u = log|λ|²``, ``P`` the M_V-centring and
+  ``c = w/‖Πρ‖²``, so its Gauss–Newton matrix is ``JᵀM_V P J/Σm + c ΠᵀM_VΠ`` with
+  ``J = du/dρ′``. J is never formed: implicit differentiation of ``E(ρ′)λ = γM_Vλ`` (Eq. 4.4)
+  gives ``δλ = −K B δρ′``, ``B = ∂(E(ρ′)λ)/∂ρ′`` (sparse, closed form per face) and
+  ``K = Q(E − σM_V)⁻¹Qᵀ`` on λ's complement ``Q`` (σ just below γ, one factorisation per
+  step), ``δu_i = 2⟨λ_i, δλ_i⟩/|λ_i|²``. The step solves the damped system by CG
+  preconditioned with ``c(1 + μ)M_V`` (two back-substitutions per iteration, to a relative
+  residual of 0.05); every trial is an exact eigensolve started from the linearised
+  eigenvector, accepted on decrease of (P) itself, with a trust radius on ``‖δρ′‖_{M_V}``.
+* ``"lbfgs"``: ``optimistix.LBFGS`` on the half-density change ``√(M_V) ρ′``
   (Eq. 3.6, in which the misfit is Euclidean), reverse-mode gradients through the
   eigensolver's implicit VJP.
 * ``"newton"``: Gauss–Newton posed jointly in ``(ρ′, λ, γ, k)``. (P) is a sum of
@@ -410,7 +420,7 @@ class AIAPResult(eqx.Module):
     objective, energy, misfit : the final objective of the formulation, its first term and
         its unweighted misfit term. "sphere": ``λᵀE(ρ′)λ`` and ``‖Π(ρ′ − ρ)‖²_{M_V}``;
         "potential": ``Var(log|λ(ρ′)|²)`` and ``‖Π(ρ′ − ρ)‖²/‖Πρ‖²``.
-    weight : w; formulation : "potential" or "sphere"; solver : "newton", "lbfgs".
+    weight : w; formulation : "potential" or "sphere"; solver : "newton_cg", "lbfgs", "newton".
     steps : solver iterations; evaluations : objective evaluations (rejected trials and line
         searches included).
     converged : stopped on a tolerance; reason : "energy", "gradient", "tolerance",
@@ -527,9 +537,11 @@ def aiap_spin_transform(
     with λ(ρ′) the eigenvector of the spin transformation by ρ′ (``E λ = γ M_V λ``): the first
     term is the spread of the conformal factor ``|λ|⁴`` (Thm 3.2; 0 iff the transformation is
     isometric up to a global scale), the second the relative ρ-misfit. Every iterate is
-    integrable by construction (ρ-valid, Def. 7.1). ``solver="lbfgs"`` (default): optimistix
-    L-BFGS on ``√(M_V) ρ′`` with gradients through the eigensolver; ``solver="newton"``: joint
-    sparse Gauss–Newton in ``(ρ′, λ, γ)``, each iterate projected onto the exact eigenvector. The output is the final λ(ρ′) normalised vertex-wise and integrated (the
+    integrable by construction (ρ-valid, Def. 7.1). ``solver="newton_cg"`` (default): reduced
+    Gauss–Newton in ρ′ with matrix-free CG steps (implicit eigenvector derivatives, one
+    factorisation per step); ``"lbfgs"``: optimistix L-BFGS on ``√(M_V) ρ′`` with gradients
+    through the eigensolver; ``"newton"``: joint sparse Gauss–Newton in ``(ρ′, λ, γ)``, each
+    iterate projected onto the exact eigenvector. The output is the final λ(ρ′) normalised vertex-wise and integrated (the
     step of Sec. 7.1, now on a λ that is already nearly unit); ``spin_vertices`` holds the
     exact spin transformation by ρ′.
 
@@ -546,26 +558,28 @@ def aiap_spin_transform(
     weight : w > 0, scale-free. Default 10 ("potential": ρ′ within a few % of ρ; on the TOSCA
         poses w = 3–30 all land close to the true pose) or 1 ("sphere").
     formulation : {"potential", "sphere"}
-    solver : "potential": {"lbfgs", "newton"} (default "lbfgs": on wolf0 → wolf1 "newton"
-        reaches the same edge distortion and distance to the pose, but in about 3× the time;
-        README, "AIAP"); "sphere": "lbfgs".
+    solver : "potential": {"newton_cg", "lbfgs", "newton"} (default "newton_cg"; all three
+        reach the same quality on the TOSCA poses, measurements in ``docs/aiap.md``);
+        "sphere": "lbfgs".
     normalize : {"mean", "none"} — "mean" removes ρ's M_V-mean and leaves ρ′ a free constant
         (the eigenvalue shift γ, footnote 24).
     init : "sphere": "naive" (the plain spin transformation's λ normalised vertex-wise,
         Sec. 7.1), "ones" (λ ≡ 1) or a (V, 4) array of λ. "potential": a (V,) starting ρ′
         (any string: start from ρ′ = ρ).
-    tol : stop when the relative decrease of the objective falls below tol ("newton": once;
-        L-BFGS: for two iterations). Default 1e-6 "newton", 1e-7 "lbfgs", 1e-9 "sphere".
+    tol : stop when the relative decrease of the objective falls below tol ("newton_cg" also
+        when the model's predicted decrease does; "newton": once; L-BFGS: for two iterations).
+        Default 1e-3 "newton_cg", 1e-6 "newton", 1e-7 "lbfgs", 1e-9 "sphere".
     gtol : "sphere": stop when ``⟨g, H₀ g⟩ ≤ gtol · objective`` (preconditioned gradient).
     atol : "sphere": stop when the objective is below atol (exact solutions, e.g. ρ = 0);
         "lbfgs": optimistix ``atol`` (at least 1e-12).
-    max_steps : iteration cap (default 30 "newton", 300 "lbfgs", 500 "sphere"); then
+    max_steps : iteration cap (default 30 "newton_cg" and "newton", 300 "lbfgs", 500
+        "sphere"); then
         ``converged=False``.
     history_size : "sphere": L-BFGS memory.
     precondition_shift : "sphere": σ·area of the preconditioner ``2(E(ρ′) + σM_V)``.
     eigen_weight : "newton": the weight ``s`` of the (relatively scaled) eigen equations in
         the step; larger is closer to the exact reduced Gauss–Newton step.
-    spin_options : "potential": options of :func:`qsa_jax.spin_transform` (``tol``, ...).
+    spin_options : "lbfgs", "newton": options of :func:`qsa_jax.spin_transform` (``tol``, ...).
     progress : None, True or callable ``(Progress)``: each step, with ``step``, ``seconds``
         since the start and ``value`` (the objective).
     method, ftol, max_iter : deprecated names of ``formulation``, ``tol``, ``max_steps`` (0.1),
@@ -631,6 +645,10 @@ def aiap_spin_transform(
             rho0 = check_rho(mesh, init)
         options = dict(spin_options or {})
         if solver == "newton_cg":
+            if set(options) - {"normalize"}:
+                raise ValueError(f"spin_options {sorted(set(options) - {'normalize'})} apply to "
+                                 "solver='lbfgs' and 'newton'; 'newton_cg' runs its own "
+                                 "eigensolves (tol 1e-10)")
             run = _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                              int(max_steps), _CG_TOL, progress)
         elif solver == "newton":
