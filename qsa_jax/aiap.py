@@ -95,7 +95,7 @@ from ._patterns import scalar_pattern, vertex_pattern
 from .dirac import check_rho, spin_matrix_blocks
 from .fit import half_density_potential
 from .geometry import corner_angles, edge_lengths, face_areas, procrustes_align, shape_distance, vertex_areas
-from .mesh import Mesh, MeshError, as_mesh, require_sphere
+from .mesh import Mesh, MeshError, as_mesh, require_surface
 from .spin import (
     canonical_eigenvector,
     integrate_lambda as _integrate_lambda,
@@ -553,7 +553,9 @@ def aiap_spin_transform(
 
     Parameters
     ----------
-    mesh : Mesh, closed genus 0.
+    mesh : Mesh, one connected surface: closed genus 0 (Thm 3.1), or with holes (natural
+        boundary conditions as in :func:`qsa_jax.spin_transform`; ``docs/aiap.md`` says what
+        is preserved there).
     rho_target : (V,) target curvature potential (e.g. :func:`qsa_jax.fit.half_density_potential`).
     weight : w > 0, scale-free. Default 10 ("potential": ρ′ within a few % of ρ; on the TOSCA
         poses w = 3–30 all land close to the true pose) or 1 ("sphere").
@@ -591,7 +593,8 @@ def aiap_spin_transform(
 
     Raises
     ------
-    MeshError : not a closed genus-0 outward surface.
+    MeshError : not one connected surface (several components, unreferenced vertices, a
+        closed surface with inward normals).
     ValueError : bad ρ (length, NaN), weight ≤ 0, or an unknown option.
 
     Example
@@ -626,7 +629,9 @@ def aiap_spin_transform(
             raise ValueError(f"{name} must be non-negative and finite, got {value}")
     if int(max_steps) < 0 or int(history_size) < 1:
         raise ValueError("max_steps must be ≥ 0 and history_size ≥ 1")
-    mesh = require_sphere(as_mesh(mesh), "an as-isometric-as-possible spin transformation")
+    # holes and handles are allowed as in spin_transform (natural boundary conditions,
+    # docs/boundary.md); their periods are not enforced (docs/aiap.md)
+    mesh = require_surface(as_mesh(mesh), "an as-isometric-as-possible spin transformation")
     mean_free = normalize == "mean"
     rho_t = normalize_rho(mesh, check_rho(mesh, rho_target), normalize=normalize)
     weight = float(weight)
@@ -946,8 +951,8 @@ def _right_projector(lam, mass, y):
 
 @jax.jit
 def _eigen_state(mesh: Mesh, rho, x0):
-    """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``, and
-    ``u = log |λ|²``."""
+    """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``
+    (None: the eigensolver's automatic warm start), and ``u = log |λ|²``."""
     values = spin_matrix_blocks(mesh, rho)
     lam, gamma, info = linalg.smallest_eigenpair(vertex_pattern(mesh.topology), values,
                                                  vertex_areas(mesh), x0=x0)
@@ -1115,7 +1120,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
                     misfit=misfit)
 
-    state = evaluate(jnp.asarray(rho0), jnp.zeros((mesh.n_vertices, 4)))
+    state = evaluate(jnp.asarray(rho0), None)  # the eigensolver's own warm start, if any
     history = [(0, time.perf_counter() - start, state["f"])]
     if progress:
         progress(Progress("aiap", "step", step=0, seconds=history[-1][1], value=state["f"]))
@@ -1129,11 +1134,12 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         delta, cg_steps = _pcg(lambda v: system.hessian(v, mu), -g,
                                1.0 / (c * (1.0 + mu) * mass), cg_tol, 50)
         cg_total += cg_steps
+        # model decrease of f at δ: CG from 0 keeps δᵀH_μδ = −gᵀδ, so no further product
+        gd, md = float(g @ delta), float(c * mu * (mass @ delta**2))
         norm = float(np.sqrt(mass @ delta**2))
-        if norm > radius:
-            delta *= radius / norm
-            norm = radius
-        predicted = -(2.0 * g @ delta + delta @ system.hessian(delta))  # model decrease of f
+        scale = min(1.0, radius / norm) if norm > 0 else 1.0
+        delta, norm = scale * delta, scale * norm
+        predicted = -(2.0 * scale * gd + scale**2 * (-gd - md))
         if predicted <= tol * state["f"]:  # the model sees nothing left to gain
             reason, steps = "energy", steps - 1
             break
@@ -1403,7 +1409,8 @@ def aiap_path(source: Mesh, rho, ts, *, target=None, progress: Callable[[str], N
 
     Parameters
     ----------
-    source : Mesh, closed genus 0.
+    source : Mesh, one connected surface (closed genus 0, or with holes as in
+        :func:`aiap_spin_transform`).
     rho : (V,) the potential at t = 1 (e.g. :func:`qsa_jax.fit.half_density_potential`).
     ts : increasing values in [0, 1]; t = 0 gives the source itself.
     target : optional Mesh (same faces) or (V, 3): the pose at t = 1, for the baseline and
@@ -1498,7 +1505,7 @@ def aiap_from_args(
 
     Parameters
     ----------
-    source_path : mesh file (closed genus 0).
+    source_path : mesh file (one connected surface; holes allowed).
     rho_path : text file with one ρ value per vertex (``numpy.loadtxt``), or
     target_pose_path : a mesh with the source's faces; ρ is its half-density difference
         (Eq. 3.6, :func:`qsa_jax.fit.half_density_potential`). Exactly one of the two.
@@ -1519,7 +1526,7 @@ def aiap_from_args(
     ------
     ValueError : neither or both of rho_path / target_pose_path, a bad ρ file, path_frames < 2,
         or outputs that exist without ``overwrite``.
-    MeshError : unreadable meshes, different connectivity, not a sphere.
+    MeshError : unreadable meshes, different connectivity, not one connected surface.
 
     Example
     -------

@@ -219,8 +219,9 @@ def test_aiap_rejects_bad_input(small):
     with pytest.raises(ValueError, match="weights"):
         aiap_tradeoff(mesh, rho, [])
     v, f = icosphere(1)
-    with pytest.raises(MeshError, match="boundary"):  # one face removed: a hole
-        aiap_spin_transform(Mesh(v, f[1:]), np.zeros(len(v)))
+    two = Mesh(np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]))
+    with pytest.raises(MeshError, match="components"):
+        aiap_spin_transform(two, np.zeros(2 * len(v)))
 
 
 def test_tradeoff_png_and_cli_entry(small, tmp_path):
@@ -524,3 +525,25 @@ def test_newton_cg_reaches_the_lbfgs_objective_in_few_steps(bumpy):
     assert cg.metrics["edge_mean"] <= 1.02 * lbfgs.metrics["edge_mean"]
     again = spin_transform(mesh, cg.rho, normalize="none")
     np.testing.assert_allclose(cg.spin_vertices, np.asarray(again.vertices), atol=1e-8)
+
+
+def test_open_surface_aiap_identity_and_isometry():
+    """Surfaces with boundary (natural boundary conditions): ρ = 0 returns the open cap itself;
+    for a real ρ the default solver is exact (spin_vertices = the spin transformation by ρ′) and
+    far more isometric than the plain spin transformation, on boundary faces as inside."""
+    from test_boundary import open_cap
+
+    v, f = open_cap(3)
+    mesh = Mesh(v, f)
+    assert mesh.topology.boundary_loops
+    still = aiap_spin_transform(mesh, np.zeros(mesh.n_vertices))
+    np.testing.assert_allclose(still.vertices, v, atol=1e-8)
+    x, y, z = v.T
+    rho = np.sin(2 * x) * np.cos(2 * y)
+    out = aiap_spin_transform(mesh, rho, weight=3.0)
+    plain = spin_transform(mesh, rho)
+    again = spin_transform(mesh, out.rho, normalize="none")
+    np.testing.assert_allclose(out.spin_vertices, np.asarray(again.vertices), atol=1e-8)
+    d_plain = isometric_distortion(mesh, plain.mesh)["edge_mean"]
+    print(f"open cap: plain edge {d_plain:.4f}, AIAP {out.metrics['edge_mean']:.4f}, {out.steps} steps")
+    assert out.metrics["edge_mean"] < 0.5 * d_plain
