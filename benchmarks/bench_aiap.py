@@ -7,8 +7,11 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    formulation "potential" with ``solver="newton_cg"`` (reduced Gauss–Newton, the default),
    ``"lbfgs"`` (the old default) and ``"newton"`` (joint Gauss–Newton); steps, time / plain
    spin, edge and area distortion (qsa_jax.aiap.isometric_distortion) and RMS distance to the
-   true pose (fit.shape_distance). Each solver is run once before timing (compilation).
-   The plain spin is the median of 3 solves (each compiled, with a new ρ).
+   true pose (fit.shape_distance). Each solver is run once before timing (compilation); its
+   time is the wall time of the whole call (results and metrics included), with the
+   factorisations and solved columns it did (qsa_jax.linalg.counters: a load-independent
+   measure of the work). The plain spin is the median of 3 solves (compiled, each with a new
+   ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call).
 2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
    against one solve of the default solver.
 3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2 against linear
@@ -35,7 +38,7 @@ import jax
 import numpy as np
 
 import qsa_jax
-from qsa_jax import Mesh, load_mesh, spin_transform
+from qsa_jax import Mesh, linalg, load_mesh, spin_transform
 from qsa_jax.aiap import aiap_path, aiap_spin_transform, aiap_tradeoff, isometric_distortion
 from qsa_jax.fit import half_density_potential, shape_distance
 from qsa_jax.geometry import vertex_areas
@@ -51,15 +54,26 @@ def unit_radius(mesh: Mesh) -> Mesh:
     return Mesh(v / np.linalg.norm(v, axis=1).max(), mesh.topology)
 
 
+def counted(fn):
+    """``(fn(), wall seconds, factorisations, solved columns)``: the linear algebra it did."""
+    linalg.reset_counters()
+    start = time.perf_counter()
+    out = fn()
+    seconds = time.perf_counter() - start
+    c = linalg.counters()
+    return out, seconds, c["factorizations"], c["solve_columns"]
+
+
 def plain_seconds(mesh, rho, repeats=3):
-    """The unit: one plain spin transformation (compiled, new ρ), median of ``repeats``."""
-    jax.block_until_ready(spin_transform(mesh, rho).vertices)  # compile
-    times = []
-    for k in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(spin_transform(mesh, np.asarray(rho) * (1 + 1e-6 * (k + 1))))
-        times.append(time.perf_counter() - start)
-    return out, float(np.median(times))
+    """The unit: one plain spin transformation (compiled, a new ρ, no warm start from an
+    earlier call), median of ``repeats``; with its factorisations and solved columns."""
+    jax.block_until_ready(spin_transform(mesh, rho, warm_start=False).vertices)  # compile
+    runs = [counted(lambda k=k: jax.block_until_ready(
+        spin_transform(mesh, np.asarray(rho) * (1 + 1e-6 * (k + 1)), warm_start=False)))
+        for k in range(repeats)]
+    out = runs[0][0]
+    plain_seconds.linalg = {"factorizations": runs[0][2], "solve_columns": runs[0][3]}
+    return out, float(np.median([r[1] for r in runs]))
 
 
 def distance(x, target):
@@ -84,22 +98,26 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
     for solver in ("newton_cg", "lbfgs", "newton"):
         aiap_spin_transform(source, rho, weight=weight, solver=solver, max_steps=1)  # compile
         cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
-        res = aiap_spin_transform(source, rho, weight=weight, solver=solver, **cap)
+        res, wall, factorizations, columns = counted(
+            lambda: aiap_spin_transform(source, rho, weight=weight, solver=solver, **cap))
         rows.append(row(solver, source, res.vertices, target, t_plain, steps=res.steps,
-                        evaluations=res.evaluations, seconds=res.seconds, reason=res.reason,
-                        objective=res.objective, rho_misfit=res.metrics["rho_misfit"]))
+                        evaluations=res.evaluations, seconds=wall, solver_seconds=res.seconds,
+                        reason=res.reason, objective=res.objective,
+                        rho_misfit=res.metrics["rho_misfit"], factorizations=factorizations,
+                        solve_columns=columns))
     return rows
 
 
 def show(title, rows):
     print(f"\n{title}")
     print(f"{'solver':22s} {'steps':>5s} {'s':>7s} {'×plain':>7s} {'edge':>7s} {'area':>7s} "
-          f"{'rms→pose':>8s} {'objective':>10s}")
+          f"{'rms→pose':>8s} {'objective':>10s} {'factor.':>7s} {'solves':>6s}")
     for r in rows:
         print(f"{r['solver']:22s} {r.get('steps', ''):>5} {r.get('seconds', float('nan')):7.2f} "
               f"{r.get('times_plain_spin', float('nan')):7.1f} {r['edge_mean']:7.4f} "
               f"{r['area_mean']:7.4f} {r['rms_to_pose']:8.4f} "
-              f"{r.get('objective', float('nan')):10.3e}")
+              f"{r.get('objective', float('nan')):10.3e} {r.get('factorizations', ''):>7} "
+              f"{r.get('solve_columns', ''):>6}")
 
 
 def save(report):
@@ -152,7 +170,8 @@ def main(argv=None):
 
 def solver_section(report, wolf, rho, plain, t_plain):
     rows = [row("source (identity)", wolf[0], wolf[0].vertices, wolf[1], t_plain),
-            row("plain spin", wolf[0], plain.vertices, wolf[1], t_plain, seconds=t_plain)]
+            row("plain spin", wolf[0], plain.vertices, wolf[1], t_plain, seconds=t_plain,
+                **plain_seconds.linalg)]
     rows += solvers(wolf[0], rho, wolf[1], t_plain)
     rows.append(row("true pose", wolf[0], wolf[1].vertices, wolf[1], t_plain))
     report["wolf0->wolf1"] = {"V": wolf[0].n_vertices, "plain_spin_seconds": t_plain,
@@ -164,9 +183,10 @@ def solver_section(report, wolf, rho, plain, t_plain):
 
 def tradeoff_section(report, wolf, rho, one, t_plain):
     weights = [3.0, 5.0, 10.0, 20.0, 30.0]
-    curve = aiap_tradeoff(wolf[0], rho, weights, target=wolf[1])
-    total = float(np.sum(curve.seconds))
+    curve, total, factorizations, columns = counted(
+        lambda: aiap_tradeoff(wolf[0], rho, weights, target=wolf[1]))
     report["tradeoff"] = {**curve.to_dict(), "total_seconds": total,
+                          "factorizations": factorizations, "solve_columns": columns,
                           "one_solve_seconds": one, "times_one_solve": total / one,
                           "times_plain_spin": total / t_plain}
     print(f"\ntrade-off over w = {weights} (default solver, warm-started): {total:.1f}s = "
@@ -182,13 +202,14 @@ def paths_section(report, wolf):
     ts = np.linspace(0.0, 1.0, 4)
     for a, b in ((0, 1), (1, 2)):
         r_ab = half_density_potential(wolf[a], wolf[b])
-        path = aiap_path(wolf[a], r_ab, ts, target=wolf[b], weight=10.0)
+        path, wall, _, _ = counted(lambda: aiap_path(wolf[a], r_ab, ts, target=wolf[b],
+                                                     weight=10.0))
         key = f"wolf{a}->wolf{b}"
-        report["paths"][key] = {**path.to_dict(), "total_seconds": float(path.seconds.sum())}
+        report["paths"][key] = {**path.to_dict(), "total_seconds": wall}
         print(f"\npath {key}: edge distortion along t {np.round(path.edge_distortion, 4).tolist()}"
               f" (linear interpolation {np.round(path.linear_edge_distortion, 4).tolist()}); "
               f"RMS to the pose at t=1 {path.target_distance:.4f}; steps "
-              f"{path.steps.tolist()}, {path.seconds.sum():.1f}s")
+              f"{path.steps.tolist()}, {wall:.1f}s")
     report["paths"]["note"] = ("TOSCA cat0 → cat1 is not run: it has 2 boundary loops; "
                                "spin_transform accepts surfaces with boundary, but AIAP still "
                                "requires closed genus-0 surfaces (docs/aiap.md).")
@@ -201,7 +222,8 @@ def armadillo_section(report, max_steps):
     x, y, _ = np.asarray(arm.vertices).T
     rho_a = 3.0 * np.sin(2 * np.pi * x) * np.cos(2 * np.pi * y)
     plain_a, t_a = plain_seconds(arm, rho_a)
-    rows_a = [row("plain spin", arm, plain_a.vertices, None, t_a, seconds=t_a)]
+    rows_a = [row("plain spin", arm, plain_a.vertices, None, t_a, seconds=t_a,
+                  **plain_seconds.linalg)]
     rows_a += solvers(arm, rho_a, None, t_a, max_steps=max_steps)
     report["armadillo"] = {"V": arm.n_vertices, "rho": "3 sin(2πx) cos(2πy), unit radius",
                            "max_steps": max_steps, "plain_spin_seconds": t_a,

@@ -1288,7 +1288,8 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
     rho_target : (V,)
     weights : sequence of w > 0 (sorted ascending here)
     warm_start : start each weight from the previous solution (λ for "sphere", ρ′ for
-        "potential"; the first from ``options["init"]``).
+        "potential"; the first from ``options["init"]``). "potential" runs from the largest
+        weight down, "sphere" from the smallest up; results are ascending in w either way.
     target : optional Mesh (same faces) or (V, 3) positions of a target pose: each result's
         distance to it is recorded (``target_distance``).
     path : optional PNG path: :func:`qsa_jax.viz.plot_tradeoff` is written there.
@@ -1308,11 +1309,16 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
     if weights.size == 0 or not np.all(np.isfinite(weights)) or weights.min() <= 0:
         raise ValueError(f"weights must be a non-empty sequence of positive numbers, got {weights}")
     progress = progress_callback(progress)
-    results = []
+    results = [None] * len(weights)
     init = options.pop("init", "naive")
-    for k, w in enumerate(weights):
+    potential = options.get("formulation", options.get("method")) in (None, "potential")
+    # "potential" sweeps from the largest weight down: its optimum is nearest the start ρ′ = ρ,
+    # and each smaller weight moves ρ′ a little further from ρ
+    order = range(len(weights) - 1, -1, -1) if potential else range(len(weights))
+    for k in order:
+        w = weights[k]
         res = aiap_spin_transform(mesh, rho_target, weight=float(w), init=init, **options)
-        results.append(res)
+        results[k] = res
         if warm_start:
             init = res.lam if res.formulation == "sphere" else res.rho
         if progress:

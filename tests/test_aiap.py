@@ -547,3 +547,16 @@ def test_open_surface_aiap_identity_and_isometry():
     d_plain = isometric_distortion(mesh, plain.mesh)["edge_mean"]
     print(f"open cap: plain edge {d_plain:.4f}, AIAP {out.metrics['edge_mean']:.4f}, {out.steps} steps")
     assert out.metrics["edge_mean"] < 0.5 * d_plain
+
+
+def test_potential_tradeoff_sweeps_down_and_matches_cold_solves(small):
+    """aiap_tradeoff with "potential" warm-starts from the largest weight down; the curve is
+    ascending in w, each point at the objective of a cold solve (0.5 %), and monotone: a larger w
+    cannot increase the misfit (exchange argument on the optima)."""
+    mesh, rho = small
+    seen = []
+    curve = aiap_tradeoff(mesh, rho, [1.0, 10.0, 3.0], progress=lambda e: seen.append(e.value))
+    assert seen == [10.0, 3.0, 1.0] and list(curve.weights) == [1.0, 3.0, 10.0]
+    assert np.all(np.diff(curve.rho_misfit) < 0)
+    cold = aiap_spin_transform(mesh, rho, weight=3.0)
+    assert curve.results[1].objective <= 1.005 * cold.objective
