@@ -50,6 +50,7 @@ nav:
   - Curvature flow: flow.md
   - Genus g and closing conditions: genus.md
   - Surfaces with boundary: boundary.md
+  - As-isometric-as-possible solvers: aiap.md
   - Errors: errors.md
   - Collections (batch): batch.md
   - Fidelity to the thesis: fidelity.md

@@ -14,8 +14,10 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call).
 2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
    against one solve of the default solver.
-3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2 against linear
-   vertex interpolation: edge distortion along the path, distance to the pose at t = 1.
+3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2, and
+   (3 frames) on the TOSCA cat pair (27.9k vertices, 2 holes: natural boundary conditions),
+   against linear vertex interpolation: edge distortion along the path, distance to the pose
+   at t = 1.
 4. Armadillo (43k vertices, ρ = 3 sin(2πx) cos(2πy), unit radius; no true pose): the default
    solver to convergence, the old ones capped (``--armadillo-steps``), time / plain spin and
    distortion. ``--quick`` skips it.
@@ -210,9 +212,18 @@ def paths_section(report, wolf):
               f" (linear interpolation {np.round(path.linear_edge_distortion, 4).tolist()}); "
               f"RMS to the pose at t=1 {path.target_distance:.4f}; steps "
               f"{path.steps.tolist()}, {wall:.1f}s")
-    report["paths"]["note"] = ("TOSCA cat0 → cat1 is not run: it has 2 boundary loops; "
-                               "spin_transform accepts surfaces with boundary, but AIAP still "
-                               "requires closed genus-0 surfaces (docs/aiap.md).")
+    cats = [unit_radius(load_mesh(DATA / f"tosca_cat{k}.off")) for k in range(2)]
+    r_cat = half_density_potential(cats[0], cats[1])
+    path, wall, _, _ = counted(lambda: aiap_path(cats[0], r_cat, np.linspace(0.0, 1.0, 3),
+                                                 target=cats[1], weight=10.0))
+    report["paths"]["cat0->cat1"] = {**path.to_dict(), "total_seconds": wall,
+                                     "V": cats[0].n_vertices,
+                                     "boundary_loops": len(cats[0].topology.boundary_loops)}
+    print(f"\npath cat0->cat1 (V={cats[0].n_vertices}, "
+          f"{len(cats[0].topology.boundary_loops)} holes): edge distortion along t "
+          f"{np.round(path.edge_distortion, 4).tolist()} (linear interpolation "
+          f"{np.round(path.linear_edge_distortion, 4).tolist()}); RMS to the pose at t=1 "
+          f"{path.target_distance:.4f}; steps {path.steps.tolist()}, {wall:.1f}s")
 
     save(report)
 
