@@ -501,6 +501,9 @@ _FORMULATIONS = ("potential", "sphere")
 _SOLVERS = {"potential": ("newton_cg", "lbfgs", "newton"), "sphere": ("lbfgs",)}
 # relative residual of the inner CG of "newton_cg" (an inexact Gauss–Newton step)
 _CG_TOL = 0.05
+# eigensolver tolerance of "newton_cg"'s trials (relative residual, as spin_transform's tol;
+# 1e-10 took 11 % more solves on the wolf for the same optimum to 7 digits)
+_EIGEN_TOL = 1e-8
 
 
 @linalg.error_boundary
@@ -553,7 +556,7 @@ def aiap_spin_transform(
 
     Parameters
     ----------
-    mesh : Mesh, one connected surface: closed genus 0 (Thm 3.1), or with holes (natural
+    mesh : Mesh, one connected genus-0 surface: closed (Thm 3.1), or with holes (natural
         boundary conditions as in :func:`qsa_jax.spin_transform`; ``docs/aiap.md`` says what
         is preserved there).
     rho_target : (V,) target curvature potential (e.g. :func:`qsa_jax.fit.half_density_potential`).
@@ -593,8 +596,8 @@ def aiap_spin_transform(
 
     Raises
     ------
-    MeshError : not one connected surface (several components, unreferenced vertices, a
-        closed surface with inward normals).
+    MeshError : not one connected genus-0 surface (several components, handles,
+        unreferenced vertices, a closed surface with inward normals).
     ValueError : bad ρ (length, NaN), weight ≤ 0, or an unknown option.
 
     Example
@@ -629,9 +632,13 @@ def aiap_spin_transform(
             raise ValueError(f"{name} must be non-negative and finite, got {value}")
     if int(max_steps) < 0 or int(history_size) < 1:
         raise ValueError("max_steps must be ≥ 0 and history_size ≥ 1")
-    # holes and handles are allowed as in spin_transform (natural boundary conditions,
-    # docs/boundary.md); their periods are not enforced (docs/aiap.md)
+    # holes are allowed as in spin_transform (natural boundary conditions, docs/boundary.md;
+    # what holds there: docs/aiap.md); handles are not
     mesh = require_surface(as_mesh(mesh), "an as-isometric-as-possible spin transformation")
+    if mesh.topology.genus != 0:
+        raise MeshError(f"an as-isometric-as-possible spin transformation needs a genus-0 "
+                        f"surface (holes allowed), but its genus is {mesh.topology.genus}; use a "
+                        "surface without handles, or choose another mesh.")
     mean_free = normalize == "mean"
     rho_t = normalize_rho(mesh, check_rho(mesh, rho_target), normalize=normalize)
     weight = float(weight)
@@ -956,13 +963,13 @@ def _right_projector(lam, mass, y):
     return y - mass[:, None] * quat.multiply(lam, s[None])
 
 
-@jax.jit
-def _eigen_state(mesh: Mesh, rho, x0):
+@functools.partial(jax.jit, static_argnames="tol")
+def _eigen_state(mesh: Mesh, rho, x0, tol: float = 1e-10):
     """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``
     (None: the eigensolver's automatic warm start), and ``u = log |λ|²``."""
     values = spin_matrix_blocks(mesh, rho)
     lam, gamma, info = linalg.smallest_eigenpair(vertex_pattern(mesh.topology), values,
-                                                 vertex_areas(mesh), x0=x0)
+                                                 vertex_areas(mesh), x0=x0, tol=tol)
     return values, lam, gamma, jnp.log(jnp.sum(lam**2, axis=1)), info.residual
 
 
@@ -1029,6 +1036,9 @@ class _GaussNewtonSystem:
         self.mass = np.asarray(vertex_areas(mesh))
         self.lam = np.asarray(lam)
         self.lam2 = np.sum(self.lam**2, axis=1)
+        # the M_V-orthonormal basis λ·{1, i, j, k} of λ's span (Σ m|λ|² = 1), and M_V times it
+        U = np.stack([np.asarray(quat.multiply(self.lam, q)).ravel() for q in np.eye(4)], 1)
+        self._span = (U, np.repeat(self.mass, 4)[:, None] * U)
         self.c, self.mean_free = c, mean_free
         inverse, indices, indptr, nnz = _rho_jacobian_layout(mesh.topology)
         data = np.bincount(inverse, weights=np.asarray(_face_rho_jacobian(mesh, rho, lam)).ravel(),
@@ -1044,12 +1054,10 @@ class _GaussNewtonSystem:
         return linalg_host_factor(*self._factor_args, key=self._key)
 
     def _k(self, x):
-        lam, m = self.lam, self.mass
-        s = np.sum(quat.multiply(quat.conjugate(lam), x), axis=0)
-        x = x - m[:, None] * quat.multiply(lam, s[None])  # Qᵀ
+        U, mU = self._span
+        x = (x.ravel() - mU @ (U.T @ x.ravel())).reshape(-1, 4)  # Qᵀ
         y = linalg.complex_to_quaternion(self._factor().solve(linalg.quaternion_to_complex(x)))
-        s = np.sum(m[:, None] * quat.multiply(quat.conjugate(lam), y), axis=0)
-        return y - quat.multiply(lam, s[None])  # Q
+        return (y.ravel() - U @ (mU.T @ y.ravel())).reshape(-1, 4)  # Q
 
     def dlam(self, v):
         """``δλ = −K B v``."""
@@ -1122,7 +1130,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         return energy + weight * misfit, energy, misfit
 
     def evaluate(rho, x0):
-        values, lam, gamma, u, _ = _eigen_state(mesh, rho, x0)
+        values, lam, gamma, u, _ = _eigen_state(mesh, rho, x0, _EIGEN_TOL)
         f, energy, misfit = objective(rho, u)
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
                     misfit=misfit)
@@ -1418,7 +1426,7 @@ def aiap_path(source: Mesh, rho, ts, *, target=None, progress: Callable[[str], N
 
     Parameters
     ----------
-    source : Mesh, one connected surface (closed genus 0, or with holes as in
+    source : Mesh, one connected genus-0 surface (closed, or with holes as in
         :func:`aiap_spin_transform`).
     rho : (V,) the potential at t = 1 (e.g. :func:`qsa_jax.fit.half_density_potential`).
     ts : increasing values in [0, 1]; t = 0 gives the source itself.

@@ -164,10 +164,12 @@ def test_features_that_need_a_sphere_still_refuse():
     for mesh, reason in ((opened, "1 boundary loops"), (bob, "genus is 1")):
         zero = np.zeros(mesh.n_vertices)
         for call in (lambda: fit_curvature_potential(mesh, mesh),
-                     lambda: aiap_spin_transform(mesh, zero),
                      lambda: spin_pair(mesh, zero)):
             with pytest.raises(MeshError, match=reason):
                 call()
+    # AIAP takes holes (test_aiap.py::test_open_surface_aiap_identity_and_isometry), not handles
+    with pytest.raises(MeshError, match="genus is 1"):
+        aiap_spin_transform(bob, np.zeros(bob.n_vertices))
 
 
 def test_cli_spin_reports_the_closing_defect(tmp_path, capsys):
