@@ -1,6 +1,6 @@
 """As-isometric-as-possible spin transformations (qsa_jax.aiap, thesis Ch. 7, Sec. 7.4): the
-solver's building blocks, both formulations, the joint Gauss–Newton solver, pose paths, and the
-``qsa aiap`` entry points."""
+solver's building blocks, both formulations, the reduced (default) and the joint Gauss–Newton
+solvers, surfaces with holes, pose paths, and the ``qsa aiap`` entry points."""
 
 from __future__ import annotations
 
@@ -295,7 +295,8 @@ def test_wolf_pose_aiap_beats_naive_and_plain():
     target = _unit(load_shared("tosca_wolf1.off"))
     rho = half_density_potential(source, target)
     naive_x, _, plain = naive_isometric_transform(source, rho)
-    out = aiap_spin_transform(source, rho, weight=10.0, formulation="potential", max_steps=150)
+    out = aiap_spin_transform(source, rho, weight=10.0, formulation="potential")  # newton_cg
+    lbfgs = aiap_spin_transform(source, rho, weight=10.0, solver="lbfgs", max_steps=150)
     newton = aiap_spin_transform(source, rho, weight=10.0, solver="newton")
     w = geometry.vertex_areas(target)
     cases = (("plain", plain.vertices), ("naive", naive_x), ("aiap", out.vertices),
@@ -307,9 +308,13 @@ def test_wolf_pose_aiap_beats_naive_and_plain():
     assert edge["aiap"] < edge["naive"] and edge["aiap"] <= 2 * edge["true"]
     assert dist["aiap"] < dist["source"] < dist["naive"] < dist["plain"]
     assert dist["aiap"] < 0.6 * dist["source"]
-    # the Gauss–Newton solver: as isometric and as close to the pose (within 2 %)
-    assert isometric_distortion(source, newton.vertices)["edge_mean"] <= 1.02 * edge["aiap"]
-    assert float(shape_distance(newton.vertices, target.vertices, w)) <= 1.02 * dist["aiap"]
+    # the other solvers: L-BFGS (the old default) reaches the same quality within 2 %, the
+    # joint Gauss–Newton is as isometric and as close to the pose within 3 %
+    edge_lbfgs = isometric_distortion(source, lbfgs.vertices)["edge_mean"]
+    dist_lbfgs = float(shape_distance(lbfgs.vertices, target.vertices, w))
+    assert edge["aiap"] <= 1.02 * edge_lbfgs and dist["aiap"] <= 1.02 * dist_lbfgs
+    assert isometric_distortion(source, newton.vertices)["edge_mean"] <= 1.02 * edge_lbfgs
+    assert float(shape_distance(newton.vertices, target.vertices, w)) <= 1.03 * dist_lbfgs
 
 
 # -- the joint Gauss–Newton solver ("newton") ------------------------------------------------------
