@@ -333,6 +333,39 @@ def test_damped_normal_equations_match_a_dense_least_squares_solve():
     np.testing.assert_allclose(eq.step(mu), ref, rtol=1e-9, atol=1e-12)
 
 
+def test_normal_equations_keep_their_analysis_when_entries_cancel():
+    """Values that make entries of JᵀJ cancel to exactly 0 (SciPy drops those) keep the
+    structural pattern: five sets of values cost at most the factor cache's 2 analyses per
+    pattern (one per step before the fix), and the step still matches a dense solve.
+    Equal patterns built anew share their CSC layout (qsa_jax.linalg caches it by digest)."""
+    from qsa_jax import linalg
+
+    dense_j = np.array([[1.0, 2.0, 0.0], [1.0, -1.0, 0.0], [0.0, 2.0, 3.0], [0.0, 0.0, 1.0]])
+    r = np.array([1.0, -2.0, 0.5, 1.0])
+    eq = DampedNormalEquations()
+    eq.linearize(sp.csr_matrix(dense_j), r)
+    pattern = eq._pattern
+    assert pattern.nnz == 7  # 3 diagonal entries, (0, 1), (1, 2) and their transposes
+    before = linalg.counters()["analyses"]
+    eq.step(1e-6)
+    for scale in (1.5, 3.0, 0.5):  # new values; a factor cache keeps ≤ 2 analyses per pattern
+        eq.linearize(sp.csr_matrix(scale * dense_j), r)
+        eq.step(1e-6)
+    dense_j[0, 1] = 1.0  # now (JᵀJ)_01 = 1·1 + 1·(−1) = 0 exactly: SciPy's product drops it
+    J = sp.csr_matrix(dense_j)
+    assert (J.T @ J).nnz == 5
+    eq.linearize(J, r)
+    assert eq._pattern is pattern
+    got = eq.step(1e-6)
+    assert linalg.counters()["analyses"] - before <= 2
+    d = np.sqrt(1e-6 * (J.T @ J).diagonal())
+    ref = np.linalg.lstsq(np.vstack([J.toarray(), np.diag(d)]), -np.concatenate([r, np.zeros(3)]),
+                          rcond=None)[0]
+    np.testing.assert_allclose(got, ref, rtol=1e-9)
+    a = linalg.SparsePattern(pattern.rows, pattern.cols, pattern.shape)
+    b = linalg.SparsePattern(pattern.rows.copy(), pattern.cols.copy(), pattern.shape)
+    assert a is not b and a.structure(True) is b.structure(True)
+
 def test_joint_jacobian_matches_dense_autodiff(small):
     """The closed-form λ/γ columns and the coloured ρ′ columns against jax.jacfwd."""
     mesh, rho = small
