@@ -42,7 +42,7 @@ of step 4 (:func:`aiap_tradeoff`). Three solvers (``solver=``):
   spin transformation, so every accepted iterate is exact and the merit is (P) itself. The
   damping uses the metric of the objective rows only (the s-weighted rows would freeze every
   column they touch). With finite s the Gauss–Newton fixed point is not exactly the minimiser
-  of (P); measurements are in the README ("AIAP").
+  of (P); measurements are in ``docs/aiap.md``.
 
 The output integrates the final λ normalised vertex-wise (Sec. 7.1's step, now on a λ that is
 already nearly unit), by Eq. (4.6) and the Poisson problem (4.8), placed like
@@ -63,7 +63,7 @@ without it the Dirichlet-like energy needs hundreds of iterations. It is written
 with ``optimistix.LBFGS``: optimistix's quasi-Newton solvers are Euclidean (no retraction or
 vector transport hook) and take no preconditioner, and both are what make it converge. It is
 nearly exactly isometric, but on real poses its least-squares compromise between the Dirac
-equation and ρ leaves the shape close to the source (README, "AIAP").
+equation and ρ leaves the shape close to the source (README, "As-isometric-as-possible spin transformations").
 
 Pose paths (:func:`aiap_path`): the near-isometric shapes for ``ρ(t) = t ρ``, ``t ∈ [0, 1]``,
 each solve warm-started from the previous one.
@@ -552,7 +552,7 @@ def aiap_spin_transform(
     ``‖(D − R(ρ′))λ‖²_{M_F} + w ‖Π(ρ′ − ρ)‖²_{M_V}`` over ``λ ∈ ∏S³`` and ρ′ (ρ′ eliminated by
     one sparse solve per λ, :func:`optimal_potential`), by a preconditioned Riemannian L-BFGS.
     Fast, isometric by construction — but the least-squares compromise between the Dirac
-    equation and ρ shrinks the deformation (README, "AIAP").
+    equation and ρ shrinks the deformation (README, "As-isometric-as-possible spin transformations").
 
     Parameters
     ----------
