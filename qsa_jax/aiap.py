@@ -63,7 +63,8 @@ without it the Dirichlet-like energy needs hundreds of iterations. It is written
 with ``optimistix.LBFGS``: optimistix's quasi-Newton solvers are Euclidean (no retraction or
 vector transport hook) and take no preconditioner, and both are what make it converge. It is
 nearly exactly isometric, but on real poses its least-squares compromise between the Dirac
-equation and ρ leaves the shape close to the source (README, "As-isometric-as-possible spin transformations").
+equation and ρ leaves the shape close to the source (README, "As-isometric-as-possible spin
+transformations").
 
 Pose paths (:func:`aiap_path`): the near-isometric shapes for ``ρ(t) = t ρ``, ``t ∈ [0, 1]``,
 each solve warm-started from the previous one.
@@ -552,7 +553,8 @@ def aiap_spin_transform(
     ``‖(D − R(ρ′))λ‖²_{M_F} + w ‖Π(ρ′ − ρ)‖²_{M_V}`` over ``λ ∈ ∏S³`` and ρ′ (ρ′ eliminated by
     one sparse solve per λ, :func:`optimal_potential`), by a preconditioned Riemannian L-BFGS.
     Fast, isometric by construction — but the least-squares compromise between the Dirac
-    equation and ρ shrinks the deformation (README, "As-isometric-as-possible spin transformations").
+    equation and ρ shrinks the deformation (README, "As-isometric-as-possible spin
+    transformations").
 
     Parameters
     ----------
