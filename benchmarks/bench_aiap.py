@@ -4,15 +4,23 @@ Everything in ONE run, with the plain spin transformation (one solve, compiled, 
 time unit measured in the same run (the machine is shared: ratios, not seconds, compare):
 
 1. wolf0 → wolf1 (TOSCA, unit radius, ρ = half-density difference, Eq. 3.6), w = 10:
-   formulation "potential" with ``solver="lbfgs"`` (the old default) and ``solver="newton"``
-   (joint Gauss–Newton); steps, time / plain spin, edge and area distortion
-   (qsa_jax.aiap.isometric_distortion) and RMS distance to the true pose (fit.shape_distance).
-   Each solver is run once before timing (compilation).
-2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff), against one solve.
-3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2 against linear
-   vertex interpolation: edge distortion along the path, distance to the pose at t = 1.
-4. Armadillo (43k vertices, ρ = 3 sin(2πx) cos(2πy), unit radius; no true pose): both solvers
-   (``--armadillo-steps`` caps each), time / plain spin and distortion. ``--quick`` skips it.
+   formulation "potential" with ``solver="newton_cg"`` (reduced Gauss–Newton, the default),
+   ``"lbfgs"`` (the old default) and ``"newton"`` (joint Gauss–Newton); steps, time / plain
+   spin, edge and area distortion (qsa_jax.aiap.isometric_distortion) and RMS distance to the
+   true pose (fit.shape_distance). Each solver is run once before timing (compilation); its
+   time is the wall time of the whole call (results and metrics included), with the
+   factorisations and solved columns it did (qsa_jax.linalg.counters: a load-independent
+   measure of the work). The plain spin is the median of 3 solves (compiled, each with a new
+   ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call).
+2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
+   against one solve of the default solver.
+3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2, and
+   (3 frames) on the TOSCA cat pair (27.9k vertices, 2 holes: natural boundary conditions),
+   against linear vertex interpolation: edge distortion along the path, distance to the pose
+   at t = 1.
+4. Armadillo (43k vertices, ρ = 3 sin(2πx) cos(2πy), unit radius; no true pose): the default
+   solver to convergence, the old ones capped (``--armadillo-steps``), time / plain spin and
+   distortion. ``--quick`` skips it.
 
 Writes benchmarks/results/bench_aiap.json. Run:  python benchmarks/bench_aiap.py [--quick]
 Needs ../shared/data; without it the script says so and exits 0.
@@ -32,7 +40,7 @@ import jax
 import numpy as np
 
 import qsa_jax
-from qsa_jax import Mesh, load_mesh, spin_transform
+from qsa_jax import Mesh, linalg, load_mesh, spin_transform
 from qsa_jax.aiap import aiap_path, aiap_spin_transform, aiap_tradeoff, isometric_distortion
 from qsa_jax.fit import half_density_potential, shape_distance
 from qsa_jax.geometry import vertex_areas
@@ -48,11 +56,26 @@ def unit_radius(mesh: Mesh) -> Mesh:
     return Mesh(v / np.linalg.norm(v, axis=1).max(), mesh.topology)
 
 
-def plain_seconds(mesh, rho):
-    jax.block_until_ready(spin_transform(mesh, rho).vertices)  # compile
+def counted(fn):
+    """``(fn(), wall seconds, factorisations, solved columns)``: the linear algebra it did."""
+    linalg.reset_counters()
     start = time.perf_counter()
-    out = jax.block_until_ready(spin_transform(mesh, np.asarray(rho) * (1 + 1e-6)))
-    return out, time.perf_counter() - start
+    out = fn()
+    seconds = time.perf_counter() - start
+    c = linalg.counters()
+    return out, seconds, c["factorizations"], c["solve_columns"]
+
+
+def plain_seconds(mesh, rho, repeats=3):
+    """The unit: one plain spin transformation (compiled, a new ρ, no warm start from an
+    earlier call), median of ``repeats``; with its factorisations and solved columns."""
+    jax.block_until_ready(spin_transform(mesh, rho, warm_start=False).vertices)  # compile
+    runs = [counted(lambda k=k: jax.block_until_ready(
+        spin_transform(mesh, np.asarray(rho) * (1 + 1e-6 * (k + 1)), warm_start=False)))
+        for k in range(repeats)]
+    out = runs[0][0]
+    plain_seconds.linalg = {"factorizations": runs[0][2], "solve_columns": runs[0][3]}
+    return out, float(np.median([r[1] for r in runs]))
 
 
 def distance(x, target):
@@ -72,26 +95,31 @@ def row(name, source, x, target, t_plain, **extra):
 
 
 def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
+    """Every "potential" solver; ``max_steps`` caps the old ones (not the default)."""
     rows = []
-    for solver in ("lbfgs", "newton"):
+    for solver in ("newton_cg", "lbfgs", "newton"):
         aiap_spin_transform(source, rho, weight=weight, solver=solver, max_steps=1)  # compile
-        cap = {} if max_steps is None else {"max_steps": max_steps}
-        res = aiap_spin_transform(source, rho, weight=weight, solver=solver, **cap)
+        cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
+        res, wall, factorizations, columns = counted(
+            lambda: aiap_spin_transform(source, rho, weight=weight, solver=solver, **cap))
         rows.append(row(solver, source, res.vertices, target, t_plain, steps=res.steps,
-                        evaluations=res.evaluations, seconds=res.seconds, reason=res.reason,
-                        objective=res.objective, rho_misfit=res.metrics["rho_misfit"]))
+                        evaluations=res.evaluations, seconds=wall, solver_seconds=res.seconds,
+                        reason=res.reason, objective=res.objective,
+                        rho_misfit=res.metrics["rho_misfit"], factorizations=factorizations,
+                        solve_columns=columns))
     return rows
 
 
 def show(title, rows):
     print(f"\n{title}")
     print(f"{'solver':22s} {'steps':>5s} {'s':>7s} {'×plain':>7s} {'edge':>7s} {'area':>7s} "
-          f"{'rms→pose':>8s} {'objective':>10s}")
+          f"{'rms→pose':>8s} {'objective':>10s} {'factor.':>7s} {'solves':>6s}")
     for r in rows:
         print(f"{r['solver']:22s} {r.get('steps', ''):>5} {r.get('seconds', float('nan')):7.2f} "
               f"{r.get('times_plain_spin', float('nan')):7.1f} {r['edge_mean']:7.4f} "
               f"{r['area_mean']:7.4f} {r['rms_to_pose']:8.4f} "
-              f"{r.get('objective', float('nan')):10.3e}")
+              f"{r.get('objective', float('nan')):10.3e} {r.get('factorizations', ''):>7} "
+              f"{r.get('solve_columns', ''):>6}")
 
 
 def save(report):
@@ -106,7 +134,7 @@ def save(report):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="skip the armadillo")
-    ap.add_argument("--armadillo-steps", type=int, default=5)
+    ap.add_argument("--armadillo-steps", type=int, default=2)
     ap.add_argument("--resume", action="store_true",
                     help="keep the solver and trade-off sections of the existing JSON and run "
                          "the pose paths and the armadillo (their own plain-spin baselines)")
@@ -134,6 +162,8 @@ def main(argv=None):
     if not args.quick:
         armadillo_section(report, args.armadillo_steps)
     report["load_average_end"] = os.getloadavg()
+    print(f"load average at the start {report['load_average_start']}, at the end "
+          f"{report['load_average_end']}")
     report["total_seconds"] = time.perf_counter() - start
     out = save(report)
     print(f"\nload average {os.getloadavg()}; wrote {out} ({report['total_seconds']:.0f}s)")
@@ -142,21 +172,23 @@ def main(argv=None):
 
 def solver_section(report, wolf, rho, plain, t_plain):
     rows = [row("source (identity)", wolf[0], wolf[0].vertices, wolf[1], t_plain),
-            row("plain spin", wolf[0], plain.vertices, wolf[1], t_plain, seconds=t_plain)]
+            row("plain spin", wolf[0], plain.vertices, wolf[1], t_plain, seconds=t_plain,
+                **plain_seconds.linalg)]
     rows += solvers(wolf[0], rho, wolf[1], t_plain)
     rows.append(row("true pose", wolf[0], wolf[1].vertices, wolf[1], t_plain))
     report["wolf0->wolf1"] = {"V": wolf[0].n_vertices, "plain_spin_seconds": t_plain,
                               "rows": rows}
     show(f"wolf0 → wolf1 (V={wolf[0].n_vertices}), plain spin {t_plain:.3f}s", rows)
     save(report)
-    return {r["solver"]: r for r in rows}["lbfgs"]["seconds"]  # the default solver
+    return {r["solver"]: r for r in rows}["newton_cg"]["seconds"]  # the default solver
 
 
 def tradeoff_section(report, wolf, rho, one, t_plain):
     weights = [3.0, 5.0, 10.0, 20.0, 30.0]
-    curve = aiap_tradeoff(wolf[0], rho, weights, target=wolf[1])
-    total = float(np.sum(curve.seconds))
+    curve, total, factorizations, columns = counted(
+        lambda: aiap_tradeoff(wolf[0], rho, weights, target=wolf[1]))
     report["tradeoff"] = {**curve.to_dict(), "total_seconds": total,
+                          "factorizations": factorizations, "solve_columns": columns,
                           "one_solve_seconds": one, "times_one_solve": total / one,
                           "times_plain_spin": total / t_plain}
     print(f"\ntrade-off over w = {weights} (default solver, warm-started): {total:.1f}s = "
@@ -172,16 +204,26 @@ def paths_section(report, wolf):
     ts = np.linspace(0.0, 1.0, 4)
     for a, b in ((0, 1), (1, 2)):
         r_ab = half_density_potential(wolf[a], wolf[b])
-        path = aiap_path(wolf[a], r_ab, ts, target=wolf[b], weight=10.0)
+        path, wall, _, _ = counted(lambda: aiap_path(wolf[a], r_ab, ts, target=wolf[b],
+                                                     weight=10.0))
         key = f"wolf{a}->wolf{b}"
-        report["paths"][key] = {**path.to_dict(), "total_seconds": float(path.seconds.sum())}
+        report["paths"][key] = {**path.to_dict(), "total_seconds": wall}
         print(f"\npath {key}: edge distortion along t {np.round(path.edge_distortion, 4).tolist()}"
               f" (linear interpolation {np.round(path.linear_edge_distortion, 4).tolist()}); "
               f"RMS to the pose at t=1 {path.target_distance:.4f}; steps "
-              f"{path.steps.tolist()}, {path.seconds.sum():.1f}s")
-    report["paths"]["note"] = ("TOSCA cat0 → cat1 is not run: it has 2 boundary loops and "
-                               "the spin transformation needs closed surfaces (surfaces with "
-                               "boundary are a separate, not yet merged, issue).")
+              f"{path.steps.tolist()}, {wall:.1f}s")
+    cats = [unit_radius(load_mesh(DATA / f"tosca_cat{k}.off")) for k in range(2)]
+    r_cat = half_density_potential(cats[0], cats[1])
+    path, wall, _, _ = counted(lambda: aiap_path(cats[0], r_cat, np.linspace(0.0, 1.0, 3),
+                                                 target=cats[1], weight=10.0))
+    report["paths"]["cat0->cat1"] = {**path.to_dict(), "total_seconds": wall,
+                                     "V": cats[0].n_vertices,
+                                     "boundary_loops": len(cats[0].topology.boundary_loops)}
+    print(f"\npath cat0->cat1 (V={cats[0].n_vertices}, "
+          f"{len(cats[0].topology.boundary_loops)} holes): edge distortion along t "
+          f"{np.round(path.edge_distortion, 4).tolist()} (linear interpolation "
+          f"{np.round(path.linear_edge_distortion, 4).tolist()}); RMS to the pose at t=1 "
+          f"{path.target_distance:.4f}; steps {path.steps.tolist()}, {wall:.1f}s")
 
     save(report)
 
@@ -191,7 +233,8 @@ def armadillo_section(report, max_steps):
     x, y, _ = np.asarray(arm.vertices).T
     rho_a = 3.0 * np.sin(2 * np.pi * x) * np.cos(2 * np.pi * y)
     plain_a, t_a = plain_seconds(arm, rho_a)
-    rows_a = [row("plain spin", arm, plain_a.vertices, None, t_a, seconds=t_a)]
+    rows_a = [row("plain spin", arm, plain_a.vertices, None, t_a, seconds=t_a,
+                  **plain_seconds.linalg)]
     rows_a += solvers(arm, rho_a, None, t_a, max_steps=max_steps)
     report["armadillo"] = {"V": arm.n_vertices, "rho": "3 sin(2πx) cos(2πy), unit radius",
                            "max_steps": max_steps, "plain_spin_seconds": t_a,

@@ -15,9 +15,19 @@ integrable spin transformation (ρ′-valid by construction, Def. 7.1); the firs
 spread of the conformal factor ``|λ|⁴`` (Thm 3.2: constant iff isometric up to scale) and
 replaces ``‖|λ|_el − 1‖`` of (7.3) by its scale-free form. ``Π`` removes the M_V-weighted
 mean: the constant that the eigenvalue γ absorbs (footnote 24) is free. ``w`` is the trade-off
-of step 4 (:func:`aiap_tradeoff`). Two solvers (``solver=``):
+of step 4 (:func:`aiap_tradeoff`). Three solvers (``solver=``):
 
-* ``"lbfgs"`` (default): ``optimistix.LBFGS`` on the half-density change ``√(M_V) ρ′``
+* ``"newton_cg"`` (default): Levenberg–Marquardt on (P) in ρ′ alone. (P) is a sum of squares
+  ``‖√(M_V/Σm) P u‖² + c‖√M_V Π(ρ′ − ρ)‖²`` with ``u = log|λ|²``, ``P`` the M_V-centring and
+  ``c = w/‖Πρ‖²``, so its Gauss–Newton matrix is ``JᵀM_V P J/Σm + c ΠᵀM_VΠ`` with
+  ``J = du/dρ′``. J is never formed: implicit differentiation of ``E(ρ′)λ = γM_Vλ`` (Eq. 4.4)
+  gives ``δλ = −K B δρ′``, ``B = ∂(E(ρ′)λ)/∂ρ′`` (sparse, closed form per face) and
+  ``K = Q(E − σM_V)⁻¹Qᵀ`` on λ's complement ``Q`` (σ just below γ, one factorisation per
+  step), ``δu_i = 2⟨λ_i, δλ_i⟩/|λ_i|²``. The step solves the damped system by CG
+  preconditioned with ``c(1 + μ)M_V`` (two back-substitutions per iteration, to a relative
+  residual of 0.05); every trial is an exact eigensolve started from the linearised
+  eigenvector, accepted on decrease of (P) itself, with a trust radius on ``‖δρ′‖_{M_V}``.
+* ``"lbfgs"``: ``optimistix.LBFGS`` on the half-density change ``√(M_V) ρ′``
   (Eq. 3.6, in which the misfit is Euclidean), reverse-mode gradients through the
   eigensolver's implicit VJP.
 * ``"newton"``: Gauss–Newton posed jointly in ``(ρ′, λ, γ, k)``. (P) is a sum of
@@ -32,7 +42,7 @@ of step 4 (:func:`aiap_tradeoff`). Two solvers (``solver=``):
   spin transformation, so every accepted iterate is exact and the merit is (P) itself. The
   damping uses the metric of the objective rows only (the s-weighted rows would freeze every
   column they touch). With finite s the Gauss–Newton fixed point is not exactly the minimiser
-  of (P); measurements are in the README ("AIAP").
+  of (P); measurements are in ``docs/aiap.md``.
 
 The output integrates the final λ normalised vertex-wise (Sec. 7.1's step, now on a λ that is
 already nearly unit), by Eq. (4.6) and the Poisson problem (4.8), placed like
@@ -53,7 +63,8 @@ without it the Dirichlet-like energy needs hundreds of iterations. It is written
 with ``optimistix.LBFGS``: optimistix's quasi-Newton solvers are Euclidean (no retraction or
 vector transport hook) and take no preconditioner, and both are what make it converge. It is
 nearly exactly isometric, but on real poses its least-squares compromise between the Dirac
-equation and ρ leaves the shape close to the source (README, "AIAP").
+equation and ρ leaves the shape close to the source (README, "As-isometric-as-possible spin
+transformations").
 
 Pose paths (:func:`aiap_path`): the near-isometric shapes for ``ρ(t) = t ρ``, ``t ∈ [0, 1]``,
 each solve warm-started from the previous one.
@@ -67,6 +78,7 @@ import os
 import time
 from typing import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -76,13 +88,15 @@ from jaxtyping import Array, Float
 from . import linalg
 from . import quaternion as quat
 from ._newton import DampedNormalEquations, spin_eigen_defect
+from .linalg._cache import value_digest
+from .linalg._solve import host_factor as linalg_host_factor
 from ._sparse_jacobian import VertexLocalJacobian
 from ._options import Progress, progress_callback, renamed
 from ._patterns import scalar_pattern, vertex_pattern
 from .dirac import check_rho, spin_matrix_blocks
 from .fit import half_density_potential
 from .geometry import corner_angles, edge_lengths, face_areas, procrustes_align, shape_distance, vertex_areas
-from .mesh import Mesh, MeshError, as_mesh, require_sphere
+from .mesh import Mesh, MeshError, as_mesh, require_surface
 from .spin import (
     canonical_eigenvector,
     integrate_lambda as _integrate_lambda,
@@ -395,8 +409,7 @@ def isometric_distortion(source: Mesh, deformed) -> dict[str, float]:
 
 
 # -- the AIAP solver ------------------------------------------------------------------------------
-@dataclasses.dataclass
-class AIAPResult:
+class AIAPResult(eqx.Module):
     """Output of :func:`aiap_spin_transform`.
 
     Attributes
@@ -408,7 +421,7 @@ class AIAPResult:
     objective, energy, misfit : the final objective of the formulation, its first term and
         its unweighted misfit term. "sphere": ``λᵀE(ρ′)λ`` and ``‖Π(ρ′ − ρ)‖²_{M_V}``;
         "potential": ``Var(log|λ(ρ′)|²)`` and ``‖Π(ρ′ − ρ)‖²/‖Πρ‖²``.
-    weight : w; formulation : "potential" or "sphere"; solver : "newton", "lbfgs".
+    weight : w; formulation : "potential" or "sphere"; solver : "newton_cg", "lbfgs", "newton".
     steps : solver iterations; evaluations : objective evaluations (rejected trials and line
         searches included).
     converged : stopped on a tolerance; reason : "energy", "gradient", "tolerance",
@@ -442,8 +455,8 @@ class AIAPResult:
     metrics: dict
     history: list
     seconds: float
-    spin_vertices: np.ndarray | None = dataclasses.field(repr=False, default=None)
-    topology: object = dataclasses.field(repr=False, default=None)
+    spin_vertices: np.ndarray | None = eqx.field(repr=False, default=None)
+    topology: object = eqx.field(repr=False, default=None, static=True)
 
     @property
     def mesh(self) -> Mesh:
@@ -486,7 +499,12 @@ def _relative(mesh, z, ref, mean_free):
 
 
 _FORMULATIONS = ("potential", "sphere")
-_SOLVERS = {"potential": ("lbfgs", "newton"), "sphere": ("lbfgs",)}
+_SOLVERS = {"potential": ("newton_cg", "lbfgs", "newton"), "sphere": ("lbfgs",)}
+# relative residual of the inner CG of "newton_cg" (an inexact Gauss–Newton step)
+_CG_TOL = 0.05
+# eigensolver tolerance of "newton_cg"'s trials (relative residual, as spin_transform's tol;
+# 1e-10 took 11 % more solves on the wolf for the same optimum to 7 digits)
+_EIGEN_TOL = 1e-8
 
 
 @linalg.error_boundary
@@ -523,9 +541,11 @@ def aiap_spin_transform(
     with λ(ρ′) the eigenvector of the spin transformation by ρ′ (``E λ = γ M_V λ``): the first
     term is the spread of the conformal factor ``|λ|⁴`` (Thm 3.2; 0 iff the transformation is
     isometric up to a global scale), the second the relative ρ-misfit. Every iterate is
-    integrable by construction (ρ-valid, Def. 7.1). ``solver="lbfgs"`` (default): optimistix
-    L-BFGS on ``√(M_V) ρ′`` with gradients through the eigensolver; ``solver="newton"``: joint
-    sparse Gauss–Newton in ``(ρ′, λ, γ)``, each iterate projected onto the exact eigenvector. The output is the final λ(ρ′) normalised vertex-wise and integrated (the
+    integrable by construction (ρ-valid, Def. 7.1). ``solver="newton_cg"`` (default): reduced
+    Gauss–Newton in ρ′ with matrix-free CG steps (implicit eigenvector derivatives, one
+    factorisation per step); ``"lbfgs"``: optimistix L-BFGS on ``√(M_V) ρ′`` with gradients
+    through the eigensolver; ``"newton"``: joint sparse Gauss–Newton in ``(ρ′, λ, γ)``, each
+    iterate projected onto the exact eigenvector. The output is the final λ(ρ′) normalised vertex-wise and integrated (the
     step of Sec. 7.1, now on a λ that is already nearly unit); ``spin_vertices`` holds the
     exact spin transformation by ρ′.
 
@@ -533,35 +553,40 @@ def aiap_spin_transform(
     ``‖(D − R(ρ′))λ‖²_{M_F} + w ‖Π(ρ′ − ρ)‖²_{M_V}`` over ``λ ∈ ∏S³`` and ρ′ (ρ′ eliminated by
     one sparse solve per λ, :func:`optimal_potential`), by a preconditioned Riemannian L-BFGS.
     Fast, isometric by construction — but the least-squares compromise between the Dirac
-    equation and ρ shrinks the deformation (README, "AIAP").
+    equation and ρ shrinks the deformation (README, "As-isometric-as-possible spin
+    transformations").
 
     Parameters
     ----------
-    mesh : Mesh, closed genus 0.
+    mesh : Mesh, one connected genus-0 surface: closed (Thm 3.1), or with holes (natural
+        boundary conditions as in :func:`qsa_jax.spin_transform`; ``docs/aiap.md`` says what
+        is preserved there).
     rho_target : (V,) target curvature potential (e.g. :func:`qsa_jax.fit.half_density_potential`).
     weight : w > 0, scale-free. Default 10 ("potential": ρ′ within a few % of ρ; on the TOSCA
         poses w = 3–30 all land close to the true pose) or 1 ("sphere").
     formulation : {"potential", "sphere"}
-    solver : "potential": {"lbfgs", "newton"} (default "lbfgs": on wolf0 → wolf1 "newton"
-        reaches the same edge distortion and distance to the pose, but in about 3× the time;
-        README, "AIAP"); "sphere": "lbfgs".
+    solver : "potential": {"newton_cg", "lbfgs", "newton"} (default "newton_cg"; all three
+        reach the same quality on the TOSCA poses, measurements in ``docs/aiap.md``);
+        "sphere": "lbfgs".
     normalize : {"mean", "none"} — "mean" removes ρ's M_V-mean and leaves ρ′ a free constant
         (the eigenvalue shift γ, footnote 24).
     init : "sphere": "naive" (the plain spin transformation's λ normalised vertex-wise,
         Sec. 7.1), "ones" (λ ≡ 1) or a (V, 4) array of λ. "potential": a (V,) starting ρ′
         (any string: start from ρ′ = ρ).
-    tol : stop when the relative decrease of the objective falls below tol ("newton": once;
-        L-BFGS: for two iterations). Default 1e-6 "newton", 1e-7 "lbfgs", 1e-9 "sphere".
+    tol : stop when the relative decrease of the objective falls below tol ("newton_cg" also
+        when the model's predicted decrease does; "newton": once; L-BFGS: for two iterations).
+        Default 1e-3 "newton_cg", 1e-6 "newton", 1e-7 "lbfgs", 1e-9 "sphere".
     gtol : "sphere": stop when ``⟨g, H₀ g⟩ ≤ gtol · objective`` (preconditioned gradient).
     atol : "sphere": stop when the objective is below atol (exact solutions, e.g. ρ = 0);
         "lbfgs": optimistix ``atol`` (at least 1e-12).
-    max_steps : iteration cap (default 30 "newton", 300 "lbfgs", 500 "sphere"); then
+    max_steps : iteration cap (default 30 "newton_cg" and "newton", 300 "lbfgs", 500
+        "sphere"); then
         ``converged=False``.
     history_size : "sphere": L-BFGS memory.
     precondition_shift : "sphere": σ·area of the preconditioner ``2(E(ρ′) + σM_V)``.
     eigen_weight : "newton": the weight ``s`` of the (relatively scaled) eigen equations in
         the step; larger is closer to the exact reduced Gauss–Newton step.
-    spin_options : "potential": options of :func:`qsa_jax.spin_transform` (``tol``, ...).
+    spin_options : "lbfgs", "newton": options of :func:`qsa_jax.spin_transform` (``tol``, ...).
     progress : None, True or callable ``(Progress)``: each step, with ``step``, ``seconds``
         since the start and ``value`` (the objective).
     method, ftol, max_iter : deprecated names of ``formulation``, ``tol``, ``max_steps`` (0.1),
@@ -573,7 +598,8 @@ def aiap_spin_transform(
 
     Raises
     ------
-    MeshError : not a closed genus-0 outward surface.
+    MeshError : not one connected genus-0 surface (several components, handles,
+        unreferenced vertices, a closed surface with inward normals).
     ValueError : bad ρ (length, NaN), weight ≤ 0, or an unknown option.
 
     Example
@@ -594,7 +620,8 @@ def aiap_spin_transform(
         raise ValueError(f"normalize must be 'mean' or 'none', not {normalize!r}")
     if weight is None:
         weight = 10.0 if formulation == "potential" else 1.0
-    defaults = {"newton": (1e-6, 30), "lbfgs": (1e-7, 300), "sphere": (1e-9, 500)}
+    defaults = {"newton_cg": (1e-3, 30), "newton": (1e-6, 30), "lbfgs": (1e-7, 300),
+                "sphere": (1e-9, 500)}
     key = "sphere" if formulation == "sphere" else solver
     tol = defaults[key][0] if tol is None else tol
     max_steps = defaults[key][1] if max_steps is None else max_steps
@@ -607,7 +634,13 @@ def aiap_spin_transform(
             raise ValueError(f"{name} must be non-negative and finite, got {value}")
     if int(max_steps) < 0 or int(history_size) < 1:
         raise ValueError("max_steps must be ≥ 0 and history_size ≥ 1")
-    mesh = require_sphere(as_mesh(mesh), "an as-isometric-as-possible spin transformation")
+    # holes are allowed as in spin_transform (natural boundary conditions, docs/boundary.md;
+    # what holds there: docs/aiap.md); handles are not
+    mesh = require_surface(as_mesh(mesh), "an as-isometric-as-possible spin transformation")
+    if mesh.topology.genus != 0:
+        raise MeshError(f"an as-isometric-as-possible spin transformation needs a genus-0 "
+                        f"surface (holes allowed), but its genus is {mesh.topology.genus}; use a "
+                        "surface without handles, or choose another mesh.")
     mean_free = normalize == "mean"
     rho_t = normalize_rho(mesh, check_rho(mesh, rho_target), normalize=normalize)
     weight = float(weight)
@@ -625,7 +658,14 @@ def aiap_spin_transform(
         else:
             rho0 = check_rho(mesh, init)
         options = dict(spin_options or {})
-        if solver == "newton":
+        if solver == "newton_cg":
+            if set(options) - {"normalize"}:
+                raise ValueError(f"spin_options {sorted(set(options) - {'normalize'})} apply to "
+                                 "solver='lbfgs' and 'newton'; 'newton_cg' runs its own "
+                                 "eigensolves (tol 1e-10)")
+            run = _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, float(tol),
+                                             int(max_steps), _CG_TOL, progress)
+        elif solver == "newton":
             run = _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                           int(max_steps), float(eigen_weight), options, progress)
         else:
@@ -837,6 +877,17 @@ def _project_state(mesh: Mesh, lam, rho, rho_t, weight, ref, mean_free: bool):
     return lam, k, energy + weight * misfit, energy, misfit
 
 
+def _backtrack(trial_at, f0: float, tries: int, shrink: float):
+    """Trials at α = 1, shrink, shrink², … until one decreases f below ``f0`` (at most
+    ``tries``): ``(α, trial, trials made)``; the last trial if none does."""
+    alpha = 1.0
+    for made in range(1, tries + 1):
+        trial = trial_at(alpha)
+        if trial["f"] < f0 or made == tries:
+            return alpha, trial, made
+        alpha *= shrink
+
+
 def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, eigen_weight,
                             spin_options, progress):
     """Levenberg–Marquardt on the joint residuals, each trial projected onto λ(ρ′) exactly."""
@@ -878,13 +929,9 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
         per_vertex[:, 1:] = per_vertex[:, 1:].sum(1, keepdims=True)
         normal_equations.linearize(J, value, damping=damping)
         d_rho = jnp.asarray(normal_equations.step(mu)[0:5 * V:5])
-        alpha = 1.0
-        for _ in range(6):
-            trial = exact(state["rho"] + alpha * d_rho)
-            evaluations += 1
-            if trial["f"] < state["f"]:
-                break
-            alpha *= 0.5
+        alpha, trial, tries = _backtrack(lambda a: exact(state["rho"] + a * d_rho), state["f"],
+                                         6, 0.5)
+        evaluations += tries
         if not trial["f"] < state["f"]:
             reason, steps = "line_search", steps - 1
             break
@@ -903,6 +950,244 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
                 evaluations=evaluations, converged=reason in ("energy", "line_search"),
                 reason=reason, history=history, seconds=time.perf_counter() - start,
                 spin_vertices=np.asarray(spin_vertices))
+
+
+# -- "potential" by reduced Gauss–Newton in ρ′ alone, matrix-free CG ------------------------------
+def _left_projector(lam, mass, x):
+    """``Q x = x − λ Σ_j m_j λ̄_j x_j``: remove the M-orthogonal part along ``{λ s : s ∈ ℍ}``."""
+    s = jnp.sum(mass[:, None] * quat.multiply(quat.conjugate(lam), x), axis=0)
+    return x - quat.multiply(lam, s[None])
+
+
+def _right_projector(lam, mass, y):
+    """``Qᵀ y = y − M λ Σ_j λ̄_j y_j`` (Qᵀ of :func:`_left_projector`)."""
+    s = jnp.sum(quat.multiply(quat.conjugate(lam), y), axis=0)
+    return y - mass[:, None] * quat.multiply(lam, s[None])
+
+
+@functools.partial(jax.jit, static_argnames="tol")
+def _eigen_state(mesh: Mesh, rho, x0, tol: float = 1e-10):
+    """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``
+    (None: the eigensolver's automatic warm start), and ``u = log |λ|²``."""
+    values = spin_matrix_blocks(mesh, rho)
+    lam, gamma, info = linalg.smallest_eigenpair(vertex_pattern(mesh.topology), values,
+                                                 vertex_areas(mesh), x0=x0, tol=tol)
+    return values, lam, gamma, jnp.log(jnp.sum(lam**2, axis=1)), info.residual
+
+
+@jax.jit
+def _shifted_values(mesh: Mesh, values, gamma):
+    """Blocks of ``E − σ M_V`` with σ just below γ: positive definite, and on λ's complement
+    its inverse is ``(E − γ M_V)⁺`` up to a relative ``(γ − σ)/(γ_j − γ)``, γ − σ = 10⁻⁶γ."""
+    mass = vertex_areas(mesh)
+    floor = 1e-8 * jnp.mean(values[_diagonal_entries(mesh.topology), 0]) / jnp.mean(mass)
+    sigma = gamma - jnp.maximum(1e-6 * jnp.abs(gamma), floor)
+    return values.at[_diagonal_entries(mesh.topology), 0].add(-sigma * mass)
+
+
+@jax.jit
+def _face_rho_jacobian(mesh: Mesh, rho, lam):
+    """Per face t, ``∂(E(ρ′)λ)_{t_a} / ∂ρ′_{t_b}`` (F, 3, 3, 4): the face's term of ``E = A†M_F A``.
+
+    ``A = D − R(ρ′)`` (Eq. 4.2, 4.3) gives the face residual ``r_t = Σ_b (d_tb λ_b − ρ′_b λ_b/3)``
+    and ``(Eλ)_a = Σ_{t∋a} A_t (d̄_ta − ρ′_a/3) r_t``, so
+    ``∂_{ρ′_b} = −(A_t/3) [(d̄_ta − ρ′_a/3) λ_b + δ_ab r_t]``.
+    """
+    d = _dirac_face_blocks(mesh)  # (F, 3, 4)
+    lf = lam[mesh.faces]
+    rf = rho[mesh.faces]
+    r = _face_residual(mesh, lam, rho)  # (F, 4)
+    term = quat.multiply(quat.conjugate(d)[:, :, None], lf[:, None]) \
+        - (rf[:, :, None, None] / 3.0) * lf[:, None]
+    term = term + jnp.eye(3)[None, :, :, None] * r[:, None, None]
+    return -(face_areas(mesh) / 3.0)[:, None, None, None] * term
+
+
+@functools.lru_cache(maxsize=8)
+def _rho_jacobian_layout(topology):
+    """CSR layout of ``B = ∂(Eλ)/∂ρ′`` (4V × V) and where each face entry is summed into it."""
+    faces = np.asarray(topology.faces)
+    V = topology.n_vertices
+    a = faces[:, :, None, None]  # row vertex
+    b = faces[:, None, :, None]  # column vertex
+    k = np.arange(4)[None, None, None, :]
+    rows = np.broadcast_to(4 * a + k, (len(faces), 3, 3, 4)).ravel()
+    cols = np.broadcast_to(b, (len(faces), 3, 3, 4)).ravel()
+    keys, inverse = np.unique(rows.astype(np.int64) * V + cols, return_inverse=True)
+    indptr = np.searchsorted(keys // V, np.arange(4 * V + 1))
+    return inverse, (keys % V).astype(np.int32), indptr.astype(np.int32), len(keys)
+
+
+class _GaussNewtonSystem:
+    """The Gauss–Newton matrix of (P) at ρ′, matrix-free, on the host.
+
+    ``J = d log|λ|²/dρ′ = −2 diag(1/|λ|²) Λᵀ K B``: ``B = ∂(E(ρ′)λ)/∂ρ′`` (sparse, from
+    :func:`_face_rho_jacobian`) and ``K = Q (E − σM_V)⁻¹ Qᵀ``, the implicit derivative of
+    ``E λ = γ M_V λ`` (Eq. 4.4) on λ's complement (``Q`` removes ``{λs : s ∈ ℍ}``; the δγ and
+    normalisation terms lie in that span, which log|λ|² up to its mean ignores), with
+    ``σ`` just below γ so that ``E − σM_V`` is positive definite and factored once. Each product
+    ``J v`` or ``Jᵀ y`` is one back-substitution.
+    """
+
+    def __init__(self, mesh: Mesh, rho, lam, gamma, values, c: float, mean_free: bool):
+        backend = linalg.get_backend(None)
+        if not backend.on_host:
+            raise ValueError("solver='newton_cg' needs a factorisation back end (CHOLMOD or "
+                             "SuperLU); use solver='lbfgs' with backend='jax'")
+        self.V = mesh.n_vertices
+        self.mass = np.asarray(vertex_areas(mesh))
+        self.lam = np.asarray(lam)
+        self.lam2 = np.sum(self.lam**2, axis=1)
+        # the M_V-orthonormal basis λ·{1, i, j, k} of λ's span (Σ m|λ|² = 1), and M_V times it
+        U = np.stack([np.asarray(quat.multiply(self.lam, q)).ravel() for q in np.eye(4)], 1)
+        self._span = (U, np.repeat(self.mass, 4)[:, None] * U)
+        self.c, self.mean_free = c, mean_free
+        inverse, indices, indptr, nnz = _rho_jacobian_layout(mesh.topology)
+        data = np.bincount(inverse, weights=np.asarray(_face_rho_jacobian(mesh, rho, lam)).ravel(),
+                           minlength=nnz)
+        self.B = sp.csr_matrix((data, indices, indptr), shape=(4 * self.V, self.V))
+        shifted = np.asarray(_shifted_values(mesh, values, gamma))
+        # looked up by key at every use: the cache may have recycled it in between
+        self._factor_args = (backend, vertex_pattern(mesh.topology), shifted)
+        self._key = value_digest(shifted)
+        self._factor()
+
+    def _factor(self):
+        return linalg_host_factor(*self._factor_args, key=self._key)
+
+    def _k(self, x):
+        U, mU = self._span
+        x = (x.ravel() - mU @ (U.T @ x.ravel())).reshape(-1, 4)  # Qᵀ
+        y = linalg.complex_to_quaternion(self._factor().solve(linalg.quaternion_to_complex(x)))
+        return (y.ravel() - U @ (mU.T @ y.ravel())).reshape(-1, 4)  # Q
+
+    def dlam(self, v):
+        """``δλ = −K B v``."""
+        return -self._k((self.B @ v).reshape(self.V, 4))
+
+    def jv(self, v):
+        return 2.0 * np.sum(self.lam * self.dlam(v), axis=1) / self.lam2
+
+    def jtv(self, y):
+        return -(self.B.T @ self._k((2.0 * y / self.lam2)[:, None] * self.lam).ravel())
+
+    def _centre(self, x):
+        return x - self.mass @ x / self.mass.sum()
+
+    def gradient(self, u, z):
+        """Half the gradient of (P): ``Jᵀ M P u / Σm + c M Π z``, ``z = ρ′ − ρ``."""
+        m = self.mass
+        z = self._centre(z) if self.mean_free else z
+        return self.jtv(m * self._centre(np.asarray(u))) / m.sum() + self.c * m * z
+
+    def hessian(self, v, mu: float = 0.0):
+        """``(JᵀMPJ/Σm + c ΠᵀM_VΠ + μ c M_V) v``."""
+        m = self.mass
+        pv = self._centre(v) if self.mean_free else v
+        return self.jtv(m * self._centre(self.jv(v))) / m.sum() + self.c * m * (pv + mu * v)
+
+
+def _pcg(apply, b, inverse_diagonal, rtol, max_steps):
+    """Preconditioned CG for ``apply(x) = b`` (SPD), from 0, to relative residual ``rtol``."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = inverse_diagonal * r
+    p = z.copy()
+    rz = r @ z
+    target = rtol * np.sqrt(rz)
+    steps = 0
+    while steps < max_steps and np.sqrt(max(rz, 0.0)) > target:
+        hp = np.asarray(apply(p))
+        curvature = p @ hp
+        if not curvature > 0:
+            break
+        alpha = rz / curvature
+        x += alpha * p
+        r -= alpha * hp
+        z = inverse_diagonal * r
+        rz, rz_old = r @ z, rz
+        p = z + (rz / rz_old) * p
+        steps += 1
+    return x, steps
+
+
+def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
+                               progress):
+    """Levenberg–Marquardt on (P) in ρ′ alone: each step a matrix-free CG on the Gauss–Newton
+    system (Jacobian of log|λ|² by implicit differentiation, one factor of the shifted E per
+    step), every trial an exact eigensolve started from the linearised eigenvector."""
+    start = time.perf_counter()
+    m = vertex_areas(mesh)
+    mass = np.asarray(m)
+    ref = float(_misfit(mesh, rho_t, jnp.zeros_like(rho_t), mean_free))
+    c = weight / (ref if ref > 0 else 1.0)
+
+    def objective(rho, u):
+        z = np.asarray(rho - rho_t)
+        if mean_free:
+            z = z - mass @ z / mass.sum()
+        pu = np.asarray(u) - mass @ np.asarray(u) / mass.sum()
+        energy = float(mass @ pu**2 / mass.sum())
+        misfit = float(mass @ z**2) / (ref if ref > 0 else 1.0)
+        return energy + weight * misfit, energy, misfit
+
+    def evaluate(rho, x0):
+        values, lam, gamma, u, _ = _eigen_state(mesh, rho, x0, _EIGEN_TOL)
+        f, energy, misfit = objective(rho, u)
+        return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
+                    misfit=misfit)
+
+    state = evaluate(jnp.asarray(rho0), None)  # the eigensolver's own warm start, if any
+    history = [(0, time.perf_counter() - start, state["f"])]
+    if progress:
+        progress(Progress("aiap", "step", step=0, seconds=history[-1][1], value=state["f"]))
+    # trust radius on ‖δ‖_{M_V}: Gauss–Newton steps past it can jump to another eigenvector branch
+    radius = float(np.sqrt(ref)) if ref > 0 else 1.0
+    mu, reason, steps, evaluations, cg_total = 1e-3, "max_steps", 0, 1, 0
+    for steps in range(1, max_steps + 1):
+        system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
+                                    state["values"], c, mean_free)
+        g = system.gradient(state["u"], np.asarray(state["rho"] - rho_t))
+        delta, cg_steps = _pcg(lambda v: system.hessian(v, mu), -g,
+                               1.0 / (c * (1.0 + mu) * mass), cg_tol, 50)
+        cg_total += cg_steps
+        # model decrease of f at δ: CG from 0 keeps δᵀH_μδ = −gᵀδ, so no further product
+        gd, md = float(g @ delta), float(c * mu * (mass @ delta**2))
+        norm = float(np.sqrt(mass @ delta**2))
+        scale = min(1.0, radius / norm) if norm > 0 else 1.0
+        delta, norm = scale * delta, scale * norm
+        predicted = -(2.0 * scale * gd + scale**2 * (-gd - md))
+        if predicted <= tol * state["f"]:  # the model sees nothing left to gain
+            reason, steps = "energy", steps - 1
+            break
+        lam_step = system.dlam(delta)
+        alpha, trial, tries = _backtrack(
+            lambda a: evaluate(state["rho"] + a * jnp.asarray(delta),
+                               jnp.asarray(system.lam + a * lam_step)), state["f"], 4, 0.25)
+        evaluations += tries
+        if not trial["f"] < state["f"]:
+            reason, steps = "line_search", steps - 1
+            break
+        ratio = (state["f"] - trial["f"]) / max(predicted, 1e-300) if alpha == 1.0 else 0.0
+        if ratio > 0.75:
+            mu, radius = max(mu / 4, 1e-8), max(radius, 2.0 * norm)
+        elif ratio < 0.25:
+            mu, radius = min(mu * 4, 1e4), (0.5 if alpha == 1.0 else 1.0) * alpha * norm
+        decrease = (state["f"] - trial["f"]) / max(abs(state["f"]), 1e-300)
+        state = trial
+        history.append((steps, time.perf_counter() - start, state["f"]))
+        if progress:
+            progress(Progress("aiap", "step", step=steps, seconds=history[-1][1], value=state["f"]))
+        if decrease <= tol:
+            reason = "energy"
+            break
+    lam = state["lam"]
+    spin_vertices, _ = _integrate_lambda(mesh, lam, placement="area")
+    return dict(lam=lam, rho=state["rho"], objective=state["f"], energy=state["energy"],
+                misfit=state["misfit"], iterations=steps, evaluations=evaluations,
+                converged=reason in ("energy", "line_search"), reason=reason, history=history,
+                seconds=time.perf_counter() - start, spin_vertices=np.asarray(spin_vertices),
+                cg_steps=cg_total)
 
 
 def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_iter, mem,
@@ -964,8 +1249,7 @@ def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_ite
 
 
 # -- the trade-off curve (Sec. 7.4, step 4) ---------------------------------------------------------
-@dataclasses.dataclass
-class Tradeoff:
+class Tradeoff(eqx.Module):
     """The trade-off of :func:`aiap_tradeoff`, one entry per weight (ascending).
 
     Attributes
@@ -993,7 +1277,7 @@ class Tradeoff:
     steps: np.ndarray
     seconds: np.ndarray
     target_distance: np.ndarray
-    results: list = dataclasses.field(repr=False, default_factory=list)
+    results: list = eqx.field(repr=False, default_factory=list)
 
     @property
     def iterations(self) -> np.ndarray:
@@ -1017,7 +1301,8 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
     rho_target : (V,)
     weights : sequence of w > 0 (sorted ascending here)
     warm_start : start each weight from the previous solution (λ for "sphere", ρ′ for
-        "potential"; the first from ``options["init"]``).
+        "potential"; the first from ``options["init"]``). "potential" runs from the largest
+        weight down, "sphere" from the smallest up; results are ascending in w either way.
     target : optional Mesh (same faces) or (V, 3) positions of a target pose: each result's
         distance to it is recorded (``target_distance``).
     path : optional PNG path: :func:`qsa_jax.viz.plot_tradeoff` is written there.
@@ -1037,11 +1322,16 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
     if weights.size == 0 or not np.all(np.isfinite(weights)) or weights.min() <= 0:
         raise ValueError(f"weights must be a non-empty sequence of positive numbers, got {weights}")
     progress = progress_callback(progress)
-    results = []
+    results = [None] * len(weights)
     init = options.pop("init", "naive")
-    for k, w in enumerate(weights):
+    potential = options.get("formulation", options.get("method")) in (None, "potential")
+    # "potential" sweeps from the largest weight down: its optimum is nearest the start ρ′ = ρ,
+    # and each smaller weight moves ρ′ a little further from ρ
+    order = range(len(weights) - 1, -1, -1) if potential else range(len(weights))
+    for k in order:
+        w = weights[k]
         res = aiap_spin_transform(mesh, rho_target, weight=float(w), init=init, **options)
-        results.append(res)
+        results[k] = res
         if warm_start:
             init = res.lam if res.formulation == "sphere" else res.rho
         if progress:
@@ -1072,8 +1362,7 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
 
 
 # -- pose paths: ρ(t) = t ρ, warm-started --------------------------------------------------------
-@dataclasses.dataclass
-class PosePath:
+class PosePath(eqx.Module):
     """The near-isometric pose path of :func:`aiap_path`, one entry per t (ascending).
 
     Attributes
@@ -1100,7 +1389,7 @@ class PosePath:
     linear_edge_distortion: np.ndarray
     linear_area_distortion: np.ndarray
     target_distance: float
-    results: list = dataclasses.field(repr=False, default_factory=list)
+    results: list = eqx.field(repr=False, default_factory=list)
 
     def to_dict(self) -> dict:
         """JSON-friendly dict of the per-frame numbers (without vertices and results)."""
@@ -1139,7 +1428,8 @@ def aiap_path(source: Mesh, rho, ts, *, target=None, progress: Callable[[str], N
 
     Parameters
     ----------
-    source : Mesh, closed genus 0.
+    source : Mesh, one connected genus-0 surface (closed, or with holes as in
+        :func:`aiap_spin_transform`).
     rho : (V,) the potential at t = 1 (e.g. :func:`qsa_jax.fit.half_density_potential`).
     ts : increasing values in [0, 1]; t = 0 gives the source itself.
     target : optional Mesh (same faces) or (V, 3): the pose at t = 1, for the baseline and
@@ -1234,7 +1524,7 @@ def aiap_from_args(
 
     Parameters
     ----------
-    source_path : mesh file (closed genus 0).
+    source_path : mesh file (one connected surface; holes allowed).
     rho_path : text file with one ρ value per vertex (``numpy.loadtxt``), or
     target_pose_path : a mesh with the source's faces; ρ is its half-density difference
         (Eq. 3.6, :func:`qsa_jax.fit.half_density_potential`). Exactly one of the two.
@@ -1255,7 +1545,7 @@ def aiap_from_args(
     ------
     ValueError : neither or both of rho_path / target_pose_path, a bad ρ file, path_frames < 2,
         or outputs that exist without ``overwrite``.
-    MeshError : unreadable meshes, different connectivity, not a sphere.
+    MeshError : unreadable meshes, different connectivity, not one connected surface.
 
     Example
     -------

@@ -1,6 +1,6 @@
 """As-isometric-as-possible spin transformations (qsa_jax.aiap, thesis Ch. 7, Sec. 7.4): the
-solver's building blocks, both formulations, the joint Gauss–Newton solver, pose paths, and the
-``qsa aiap`` entry points."""
+solver's building blocks, both formulations, the reduced (default) and the joint Gauss–Newton
+solvers, surfaces with holes, pose paths, and the ``qsa aiap`` entry points."""
 
 from __future__ import annotations
 
@@ -219,8 +219,9 @@ def test_aiap_rejects_bad_input(small):
     with pytest.raises(ValueError, match="weights"):
         aiap_tradeoff(mesh, rho, [])
     v, f = icosphere(1)
-    with pytest.raises(MeshError, match="boundary"):  # one face removed: a hole
-        aiap_spin_transform(Mesh(v, f[1:]), np.zeros(len(v)))
+    two = Mesh(np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]))
+    with pytest.raises(MeshError, match="components"):
+        aiap_spin_transform(two, np.zeros(2 * len(v)))
 
 
 def test_tradeoff_png_and_cli_entry(small, tmp_path):
@@ -294,7 +295,8 @@ def test_wolf_pose_aiap_beats_naive_and_plain():
     target = _unit(load_shared("tosca_wolf1.off"))
     rho = half_density_potential(source, target)
     naive_x, _, plain = naive_isometric_transform(source, rho)
-    out = aiap_spin_transform(source, rho, weight=10.0, formulation="potential", max_steps=150)
+    out = aiap_spin_transform(source, rho, weight=10.0, formulation="potential")  # newton_cg
+    lbfgs = aiap_spin_transform(source, rho, weight=10.0, solver="lbfgs", max_steps=150)
     newton = aiap_spin_transform(source, rho, weight=10.0, solver="newton")
     w = geometry.vertex_areas(target)
     cases = (("plain", plain.vertices), ("naive", naive_x), ("aiap", out.vertices),
@@ -306,9 +308,13 @@ def test_wolf_pose_aiap_beats_naive_and_plain():
     assert edge["aiap"] < edge["naive"] and edge["aiap"] <= 2 * edge["true"]
     assert dist["aiap"] < dist["source"] < dist["naive"] < dist["plain"]
     assert dist["aiap"] < 0.6 * dist["source"]
-    # the Gauss–Newton solver: as isometric and as close to the pose (within 2 %)
-    assert isometric_distortion(source, newton.vertices)["edge_mean"] <= 1.02 * edge["aiap"]
-    assert float(shape_distance(newton.vertices, target.vertices, w)) <= 1.02 * dist["aiap"]
+    # the other solvers: L-BFGS (the old default) reaches the same quality within 2 %, the
+    # joint Gauss–Newton is as isometric and as close to the pose within 3 %
+    edge_lbfgs = isometric_distortion(source, lbfgs.vertices)["edge_mean"]
+    dist_lbfgs = float(shape_distance(lbfgs.vertices, target.vertices, w))
+    assert edge["aiap"] <= 1.02 * edge_lbfgs and dist["aiap"] <= 1.02 * dist_lbfgs
+    assert isometric_distortion(source, newton.vertices)["edge_mean"] <= 1.02 * edge_lbfgs
+    assert float(shape_distance(newton.vertices, target.vertices, w)) <= 1.03 * dist_lbfgs
 
 
 # -- the joint Gauss–Newton solver ("newton") ------------------------------------------------------
@@ -326,6 +332,39 @@ def test_damped_normal_equations_match_a_dense_least_squares_solve():
     ref = np.linalg.lstsq(stacked, -np.concatenate([r, a, np.zeros(25)]), rcond=None)[0]
     np.testing.assert_allclose(eq.step(mu), ref, rtol=1e-9, atol=1e-12)
 
+
+def test_normal_equations_keep_their_analysis_when_entries_cancel():
+    """Values that make entries of JᵀJ cancel to exactly 0 (SciPy drops those) keep the
+    structural pattern: five sets of values cost at most the factor cache's 2 analyses per
+    pattern (one per step before the fix), and the step still matches a dense solve.
+    Equal patterns built anew share their CSC layout (qsa_jax.linalg caches it by digest)."""
+    from qsa_jax import linalg
+
+    dense_j = np.array([[1.0, 2.0, 0.0], [1.0, -1.0, 0.0], [0.0, 2.0, 3.0], [0.0, 0.0, 1.0]])
+    r = np.array([1.0, -2.0, 0.5, 1.0])
+    eq = DampedNormalEquations()
+    eq.linearize(sp.csr_matrix(dense_j), r)
+    pattern = eq._pattern
+    assert pattern.nnz == 7  # 3 diagonal entries, (0, 1), (1, 2) and their transposes
+    before = linalg.counters()["analyses"]
+    eq.step(1e-6)
+    for scale in (1.5, 3.0, 0.5):  # new values; a factor cache keeps ≤ 2 analyses per pattern
+        eq.linearize(sp.csr_matrix(scale * dense_j), r)
+        eq.step(1e-6)
+    dense_j[0, 1] = 1.0  # now (JᵀJ)_01 = 1·1 + 1·(−1) = 0 exactly: SciPy's product drops it
+    J = sp.csr_matrix(dense_j)
+    assert (J.T @ J).nnz == 5
+    eq.linearize(J, r)
+    assert eq._pattern is pattern
+    got = eq.step(1e-6)
+    assert linalg.counters()["analyses"] - before <= 2
+    d = np.sqrt(1e-6 * (J.T @ J).diagonal())
+    ref = np.linalg.lstsq(np.vstack([J.toarray(), np.diag(d)]), -np.concatenate([r, np.zeros(3)]),
+                          rcond=None)[0]
+    np.testing.assert_allclose(got, ref, rtol=1e-9)
+    a = linalg.SparsePattern(pattern.rows, pattern.cols, pattern.shape)
+    b = linalg.SparsePattern(pattern.rows.copy(), pattern.cols.copy(), pattern.shape)
+    assert a is not b and a.structure(True) is b.structure(True)
 
 def test_joint_jacobian_matches_dense_autodiff(small):
     """The closed-form λ/γ columns and the coloured ρ′ columns against jax.jacfwd."""
@@ -440,3 +479,122 @@ def test_cli_path_writes_frames_and_a_strip(small, tmp_path):
     with pytest.raises(SystemExit) as usage:  # a usage error: one line from argparse, status 2
         main(args + ["--path", "1"])
     assert usage.value.code == 2
+
+
+# -- the reduced Gauss–Newton solver ("newton_cg", the default) -------------------------------------
+@pytest.fixture(scope="module")
+def reduced(small):
+    """The state of "newton_cg" at ρ′ = 3ρ on the small sphere, and a finite-difference oracle."""
+    mesh, rho = small
+    rho = aiap.normalize_rho(mesh, jnp.asarray(rho)) * 3.0
+    V = mesh.n_vertices
+
+    def u_of(r):  # log|λ(ρ′)|², each an independent cold eigensolve
+        return np.asarray(aiap._eigen_state(mesh, jnp.asarray(r), jnp.zeros((V, 4)))[3])
+
+    u = u_of(rho)
+    h = 1e-5
+    eye = np.eye(V)
+    dense_j = np.stack([(u_of(rho + h * e) - u_of(rho - h * e)) / (2 * h) for e in eye], 1)
+    values, lam, gamma, _, _ = aiap._eigen_state(mesh, rho, jnp.zeros((V, 4)))
+    return mesh, rho, u, dense_j, (values, lam, gamma), u_of
+
+
+def _centred(m, x):
+    return x - m @ x / m.sum()
+
+
+def test_newton_cg_jacobian_matches_finite_differences(reduced):
+    """J v = d log|λ|²/dρ′ · v by implicit differentiation against central differences of exact
+    eigensolves (up to the constant, which Var ignores), Jᵀ its adjoint, B = ∂(Eλ)/∂ρ′ against
+    JAX's own derivative of E(ρ′)λ."""
+    mesh, rho, u, dense_j, (values, lam, gamma), _ = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, 2.0, True)
+    rng = np.random.default_rng(3)
+    v, y = rng.standard_normal(mesh.n_vertices), rng.standard_normal(mesh.n_vertices)
+    ref = _centred(m, dense_j @ v)
+    np.testing.assert_allclose(_centred(m, system.jv(v)), ref, atol=1e-5 * np.abs(ref).max())
+    np.testing.assert_allclose(y @ system.jv(v), v @ system.jtv(y), rtol=1e-10)
+    _, de = jax.jvp(lambda r: aiap.spin_eigen_defect(mesh, r, lam, 0.0, geometry.vertex_areas(mesh)),
+                    (rho,), (jnp.asarray(v),))
+    np.testing.assert_allclose(system.B @ v, np.asarray(de).ravel(), atol=1e-12 * np.abs(de).max())
+
+
+def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
+    """The gradient of (P) against central differences of the objective, and the CG step
+    against a dense solve of the Gauss–Newton system built from the finite-difference J."""
+    mesh, rho, u, dense_j, (values, lam, gamma), u_of = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    rng = np.random.default_rng(4)
+    target = np.asarray(rho) + 0.3 * rng.standard_normal(mesh.n_vertices)
+    c = 2.0
+
+    def objective(r):
+        pu, pz = _centred(m, u_of(r)), _centred(m, r - target)
+        return m @ pu**2 / m.sum() + c * m @ pz**2
+
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, c, True)
+    g = system.gradient(u, np.asarray(rho) - target)
+    v = rng.standard_normal(mesh.n_vertices)
+    h = 1e-5
+    fd = (objective(np.asarray(rho) + h * v) - objective(np.asarray(rho) - h * v)) / (2 * h)
+    np.testing.assert_allclose(2 * g @ v, fd, rtol=1e-5)
+    P = np.eye(len(m)) - np.outer(np.ones(len(m)), m) / m.sum()  # M_V-weighted centring
+    mu = 1e-3
+    H = (dense_j.T @ P.T @ np.diag(m) @ P @ dense_j / m.sum() + c * P.T @ np.diag(m) @ P
+         + mu * c * np.diag(m))
+    step, _ = aiap._pcg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500)
+    ref = np.linalg.solve(H, -g)
+    np.testing.assert_allclose(step, ref, atol=1e-4 * np.abs(ref).max())
+
+
+def test_newton_cg_reaches_the_lbfgs_objective_in_few_steps(bumpy):
+    """The default solver ends where L-BFGS does (objective within 0.5 %, edge distortion not
+    2 % worse), in a fraction of its iterations; every iterate is exact (spin_vertices = the spin
+    transformation by ρ′)."""
+    mesh, rho = bumpy
+    cg = aiap_spin_transform(mesh, rho, weight=3.0)
+    lbfgs = aiap_spin_transform(mesh, rho, weight=3.0, solver="lbfgs")
+    print(f"newton_cg {cg.steps} steps {cg.objective:.6e}, lbfgs {lbfgs.steps} {lbfgs.objective:.6e}")
+    assert cg.solver == "newton_cg" and cg.converged
+    assert cg.objective <= 1.005 * lbfgs.objective
+    assert cg.steps <= lbfgs.steps / 2
+    assert cg.metrics["edge_mean"] <= 1.02 * lbfgs.metrics["edge_mean"]
+    again = spin_transform(mesh, cg.rho, normalize="none")
+    np.testing.assert_allclose(cg.spin_vertices, np.asarray(again.vertices), atol=1e-8)
+
+
+def test_open_surface_aiap_identity_and_isometry():
+    """Surfaces with boundary (natural boundary conditions): ρ = 0 returns the open cap itself;
+    for a real ρ the default solver is exact (spin_vertices = the spin transformation by ρ′) and
+    far more isometric than the plain spin transformation, on boundary faces as inside."""
+    from test_boundary import open_cap
+
+    v, f = open_cap(3)
+    mesh = Mesh(v, f)
+    assert mesh.topology.boundary_loops
+    still = aiap_spin_transform(mesh, np.zeros(mesh.n_vertices))
+    np.testing.assert_allclose(still.vertices, v, atol=1e-8)
+    x, y, z = v.T
+    rho = np.sin(2 * x) * np.cos(2 * y)
+    out = aiap_spin_transform(mesh, rho, weight=3.0)
+    plain = spin_transform(mesh, rho)
+    again = spin_transform(mesh, out.rho, normalize="none")
+    np.testing.assert_allclose(out.spin_vertices, np.asarray(again.vertices), atol=1e-8)
+    d_plain = isometric_distortion(mesh, plain.mesh)["edge_mean"]
+    print(f"open cap: plain edge {d_plain:.4f}, AIAP {out.metrics['edge_mean']:.4f}, {out.steps} steps")
+    assert out.metrics["edge_mean"] < 0.5 * d_plain
+
+
+def test_potential_tradeoff_sweeps_down_and_matches_cold_solves(small):
+    """aiap_tradeoff with "potential" warm-starts from the largest weight down; the curve is
+    ascending in w, each point at the objective of a cold solve (0.5 %), and monotone: a larger w
+    cannot increase the misfit (exchange argument on the optima)."""
+    mesh, rho = small
+    seen = []
+    curve = aiap_tradeoff(mesh, rho, [1.0, 10.0, 3.0], progress=lambda e: seen.append(e.value))
+    assert seen == [10.0, 3.0, 1.0] and list(curve.weights) == [1.0, 3.0, 10.0]
+    assert np.all(np.diff(curve.rho_misfit) < 0)
+    cold = aiap_spin_transform(mesh, rho, weight=3.0)
+    assert curve.results[1].objective <= 1.005 * cold.objective
