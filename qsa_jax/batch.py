@@ -317,11 +317,14 @@ def _job_options(job: str, options: dict | None) -> dict:
     if job == "spectrum":
         for key in merged:
             _positive_int(merged[key], f"spectrum option {key}")
+    from .aiap import _SOLVERS  # the solver lists live with the solvers
+
+    _AIAP_SOLVERS = tuple(dict.fromkeys(s for names in _SOLVERS.values() for s in names))
     choices = {"spin": {"rho_on": ("vertex", "face"), "normalize": ("mean", "project", "none"),
                         "placement": ("area", "unit_radius", "none")},
                "fit": {"solver": ("levenberg_marquardt", "gauss_newton", "bfgs", "newton")},
                "aiap": {"formulation": ("potential", "sphere"),
-                        "solver": (None, "lbfgs", "newton")}}.get(job, {})
+                        "solver": (None,) + _AIAP_SOLVERS}}.get(job, {})
     for key, allowed in choices.items():
         if merged[key] not in allowed:
             raise BatchError(f"{job} option {key} must be one of {', '.join(map(str, allowed))}, "
