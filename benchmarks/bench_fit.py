@@ -11,13 +11,23 @@ Adam's time for the same milestone. Each solver has a step budget (Newton 20, LM
 BFGS 60 evaluations; Adam a time budget), so the table compares the speed of the descent, not who
 was given more time.
 
+``--unreachable``: targets that no spin transformation reaches, fitted to a stationary point
+(unit radius): spot → a Crane-convention target (``generalized=False, normalize="none"``, fitted
+with the default options), spot + Gaussian noise (1e-3 and 1e-2 of the radius), wolf0 → wolf1
+(another pose) and blub → a model-mismatch target. Per case: the library's default path (joint
+Newton, then the all-at-once sparse Gauss–Newton), Levenberg–Marquardt after Newton, and optax
+Adam with a time budget, all from the same start, in the same run; distance, gradient ratio
+(``‖∇_ρ f‖`` end / start), stationarity (ratio ≤ 1e-4), steps and seconds.
+
 Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
-Writes benchmarks/results/bench_fit.json.
+       python benchmarks/bench_fit.py --unreachable [--cases spot_crane ...] [--budget 120]
+Writes benchmarks/results/bench_fit.json (bench_fit_unreachable.json).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import jax
@@ -29,7 +39,7 @@ import qsa_jax as qsa
 from qsa_jax.fit import _joint_newton, half_density_potential
 from qsa_jax.geometry import procrustes_align
 
-from _common import DATA, machine, write_results
+from _common import DATA, machine, shared_mesh, unit_radius, write_results
 
 
 def unit(mesh):
@@ -103,13 +113,100 @@ def run_solver(source, target, solver, tol, max_steps):
                 milestones=milestones(fit.history))
 
 
+def unreachable_case(name):
+    """(source, target vertices, clean-to-target distance or None) of one unreachable case."""
+    if name.startswith("spot"):
+        source = unit_radius(shared_mesh("crane_spot.obj"))
+        x, y, z = np.asarray(source.vertices).T
+        rho = 2.0 * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z)
+        if name == "spot_crane":
+            target = qsa.spin_transform(source, rho, generalized=False, normalize="none").vertices
+            return source, np.asarray(target), None
+        clean = np.asarray(qsa.spin_transform(source, rho).vertices)
+        sigma = float(name.split("_")[-1])
+        noisy = clean + sigma * np.random.default_rng(0).standard_normal(clean.shape)
+        w = qsa.geometry.vertex_areas(source.with_vertices(noisy))
+        return source, noisy, float(qsa.geometry.shape_distance(clean, noisy, w))
+    if name == "wolf":
+        source = unit_radius(shared_mesh("tosca_wolf0.off"))
+        return source, np.asarray(unit_radius(shared_mesh("tosca_wolf1.off")).vertices), None
+    source = unit_radius(shared_mesh("crane_blub.obj"))
+    x, y, z = np.asarray(source.vertices).T
+    rho = 2.0 * np.sin(2 * x) * np.cos(2 * z) + y
+    # model mismatch: Crane's eigenproblem, ρ per face, used as given
+    rho_f = rho[np.asarray(source.faces)].mean(1)
+    target = qsa.spin_transform(source, rho_f, rho_on="face", generalized=False, normalize="none")
+    return source, np.asarray(target.vertices), None
+
+
+def adam_stationary(source, target, budget_s, lr=0.02):
+    """optax Adam on the fit's objective with a time budget; gradient ratio by the library's."""
+    from qsa_jax.fit import _Pairs, _TrueObjective
+
+    w = qsa.geometry.vertex_areas(source.with_vertices(target))
+    y = jnp.asarray(target)
+    pairs = _Pairs(jnp.arange(source.n_vertices), y, w / jnp.sum(w),
+                   qsa.geometry.rms_radius(y, w))
+    objective = _TrueObjective(source, pairs, None, {})
+    rho = half_density_potential(source, source.with_vertices(target))
+    value, grad = objective.value_and_gradient(rho)
+    g0 = float(jnp.linalg.norm(grad))
+    opt = optax.adam(lr)
+    state, steps, start = opt.init(rho), 0, time.perf_counter()
+    best = (float(value), rho, g0)
+    while time.perf_counter() - start < budget_s:
+        updates, state = opt.update(grad, state)
+        rho = optax.apply_updates(rho, updates)
+        value, grad = objective.value_and_gradient(rho)
+        steps += 1
+        if float(value) < best[0]:
+            best = (float(value), rho, float(jnp.linalg.norm(grad)))
+    return dict(solver="adam (baseline)", steps=steps, seconds=time.perf_counter() - start,
+                distance=float(np.sqrt(2 * best[0])), gradient_ratio=best[2] / g0,
+                stationary=best[2] / g0 <= 1e-4)
+
+
+def run_unreachable(cases, budget, max_steps):
+    results = {**machine(), "budget_s": budget, "cases": {}}
+    print(f"machine {machine()}")
+    for name in cases:
+        source, target, clean = unreachable_case(name)
+        print(f"\n{name}: V={source.n_vertices}" + (f", clean-to-noisy distance {clean:.3e}"
+                                                    if clean else ""), flush=True)
+        rows = []
+        for label, options in (("library (newton+sparse_gauss_newton)", {}),
+                               ("newton+levenberg_marquardt", dict(solver="levenberg_marquardt"))):
+            start = time.perf_counter()
+            fit = qsa.fit_curvature_potential(source, target, max_steps=max_steps, **options)
+            rows.append(dict(solver=label, steps=fit.steps, seconds=time.perf_counter() - start,
+                             distance=fit.distance, gradient_ratio=fit.gradient_ratio,
+                             stationary=fit.stationary))
+        rows.append(adam_stationary(source, target, budget))
+        load = os.getloadavg()[0]
+        print(f"{'solver':38s} {'steps':>5s} {'seconds':>8s} {'distance':>10s} {'grad ratio':>10s} "
+              f"stationary  (load {load:.1f})")
+        for r in rows:
+            print(f"{r['solver']:38s} {r['steps']:5d} {r['seconds']:8.1f} {r['distance']:10.3e} "
+                  f"{r['gradient_ratio']:10.2e} {r['stationary']}", flush=True)
+        results["cases"][name] = dict(V=source.n_vertices, clean_distance=clean, load=load,
+                                      rows=rows)
+        print(f"wrote {write_results('bench_fit_unreachable.json', results)}")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--unreachable", action="store_true", help="the unreachable-target cases")
+    p.add_argument("--cases", nargs="*", default=["spot_crane", "spot_noise_1e-3",
+                                                   "spot_noise_1e-2", "wolf", "blub"])
+    p.add_argument("--budget", type=float, default=120.0, help="Adam's seconds per case")
+    p.add_argument("--max-steps", type=int, default=50, help="step limit of the library and LM")
     p.add_argument("--quick", action="store_true", help="wolf0 only, fewer steps")
     p.add_argument("--tol", type=float, default=1e-6)
     p.add_argument("--meshes", nargs="*", default=["tosca_wolf0.off", "crane_blub.obj"])
     p.add_argument("--adam-budget", type=float, default=120.0, help="seconds for the baseline")
     args = p.parse_args()
+    if args.unreachable:
+        return run_unreachable(args.cases, args.budget, args.max_steps)
     meshes = args.meshes[:1] if args.quick else args.meshes
     scale = 0.5 if args.quick else 1.0
     results = {**machine(), "tol": args.tol, "meshes": {}}

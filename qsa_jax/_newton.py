@@ -61,12 +61,15 @@ class DampedNormalEquations:
         self._pattern = None
 
     def linearize(self, J: sp.spmatrix, r: np.ndarray, rows: np.ndarray | None = None,
-                  row_values: np.ndarray | None = None, damping: np.ndarray | None = None):
+                  row_values: np.ndarray | None = None, damping: np.ndarray | None = None,
+                  floor: float = 1e-9):
         """Set the Jacobian ``J``, residual ``r`` and optional dense rows ``A``, values ``a``.
 
         ``damping`` (n,) replaces ``diag(JᵀJ)`` as the metric of the damping, e.g. to leave
         out heavily weighted constraint rows that would otherwise freeze their columns; then
-        ``1e-9 diag(JᵀJ)`` is added to every pivot as well.
+        ``floor · diag(JᵀJ)`` is added to every pivot as well (``floor=0``: none, for systems
+        whose undamped columns are determined by the rows, where the floor would act as a
+        damping of the heavily weighted columns).
         """
         J = sp.csr_matrix(J)
         n = J.shape[1]
@@ -86,7 +89,7 @@ class DampedNormalEquations:
                          else np.asarray(damping)[self._diagonal_index])
         # with a custom metric, a relative floor on every pivot: heavily weighted rows make
         # JᵀJ too ill-conditioned for Cholesky in floating point otherwise
-        self._floor = 0.0 if damping is None else 1e-9 * diagonal
+        self._floor = 0.0 if damping is None else floor * diagonal
 
     def step(self, mu: float) -> np.ndarray:
         """The damped step δ for damping ``mu`` (relative to the diagonal of ``JᵀJ``)."""

@@ -21,6 +21,7 @@ these choices are in ``docs/numerics.md`` ("Fitting").
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import equinox as eqx
@@ -38,6 +39,7 @@ from ._descent import DampedGaussNewtonDescent, TruncatedCG, _identity, _Levenbe
 from ._options import Progress, moved, progress_callback, renamed
 from .geometry import (
     apply_cotan_laplacian,
+    cotan_laplacian_values,
     cotan_weights,
     face_areas,
     face_normals,
@@ -49,7 +51,7 @@ from .geometry import (
     vertex_areas,
     vertex_normals,
 )
-from ._newton import constrained_gauss_newton, spin_eigen_defect
+from ._newton import DampedNormalEquations, constrained_gauss_newton, spin_eigen_defect
 from ._sparse_jacobian import VertexLocalJacobian
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
 from .spin import CONVENTIONS, poisson_rhs, spin_transform, transform_edges
@@ -60,7 +62,9 @@ __all__ = [
     "half_density_potential",
 ]
 
-_SOLVERS = ("levenberg_marquardt", "gauss_newton", "bfgs", "newton")
+_SOLVERS = ("sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton")
+#: the gradient ratio at or below which a fit counts as stationary
+STATIONARY_RATIO = 1e-4
 
 
 class FitResult(eqx.Module):
@@ -79,8 +83,10 @@ class FitResult(eqx.Module):
     solver : name of the solver: ``"newton"``, ``"newton+<solver>"`` when Newton stalled and
         the least-squares solver went on, or the solver alone (``newton=False``).
     newton_residuals : relative joint residual after each Newton step, or None.
-    gradient_ratio : ``‖∇_ρ loss‖`` at the end over its value at the start (through
-        ``spin_transform``'s autodiff), for the correspondence-free losses; else None.
+    gradient_ratio : ``‖∇_ρ f‖`` of the true objective ``f`` (the loss) at the end over its
+        value at the initial ρ, through ``spin_transform``'s autodiff.
+    stationary : ``gradient_ratio ≤ 1e-4`` (:data:`STATIONARY_RATIO`): the fit ended at a
+        stationary point of the loss (a local minimum, as every step decreased it).
     """
 
     rho: np.ndarray
@@ -93,6 +99,7 @@ class FitResult(eqx.Module):
     solver: str
     newton_residuals: list | None = None
     gradient_ratio: float | None = None
+    stationary: bool | None = None
 
 
 def _jacobian_norm(fn, x, iterations: int = 6) -> float:
@@ -183,12 +190,13 @@ def fit_curvature_potential(
     *,
     loss: str = "vertices",
     init=None,
-    solver: str = "levenberg_marquardt",
+    solver: str = "sparse_gauss_newton",
     smoothness: float = 0.0,
     size: float = 0.0,
     tol: float = 1e-10,
     atol: float = 1e-12,
     max_steps: int = 50,
+    gradient_tol: float = 1e-4,
     cg_max_steps: int = 100,
     initial_damping: float = 1e-3,
     precondition: str | None = "area",
@@ -214,14 +222,22 @@ def fit_curvature_potential(
     init : {"half_density", "zero"}, (V,) array or None
         Start from Eq. (3.6), ρ = (H̃|df̃| − H|df|)/|df| (:func:`half_density_potential`), or 0.
         None: "half_density" for ``loss="vertices"``, "zero" for the others.
-    solver : {"levenberg_marquardt", "gauss_newton", "bfgs", "newton"}
-        The least-squares solver that continues where the joint Newton method stalls, or
-        ``"newton"``: Newton alone (its best iterate is returned, ``converged`` False if it
-        stalled).
+    solver : {"sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton"}
+        The solver that continues where the joint Newton method stalls (the target is not
+        reachable: noise, another model, another pose), or ``"newton"``: Newton alone (its best
+        iterate is returned, ``converged`` False if it stalled). ``"sparse_gauss_newton"``
+        (default): Gauss–Newton on the aligned distance itself, all at once in ρ, λ, γ and the
+        positions with one sparse factorisation per step, every iterate an exact spin
+        transformation (:func:`_sparse_gauss_newton`); it stops at a stationary point
+        (``gradient_tol``). The others are optimistix's, matrix-free.
     smoothness, size : float
         Optional regularisers added to the residual: ``smoothness · Σ_edges w_ij (ρ_i − ρ_j)²``
         (cotangent Dirichlet energy) and ``size · ‖ρ‖²_{M_V}`` (both relative to the area).
-    tol, atol, max_steps : optimistix termination (relative and absolute tolerance, step limit).
+    tol, atol, max_steps : optimistix termination (relative and absolute tolerance, step limit);
+        ``max_steps`` is also the step limit of ``"sparse_gauss_newton"``.
+    gradient_tol : float
+        ``"sparse_gauss_newton"`` stops when ``‖∇_ρ f‖`` falls to ``gradient_tol`` times its
+        value at the initial ρ (``gradient_ratio``).
     cg_max_steps : CG iterations per (damped) Gauss–Newton step (truncated CG, :class:`TruncatedCG`).
     initial_damping : float
         Levenberg–Marquardt's first damping, relative to ``‖J‖²`` at the initial point.
@@ -272,6 +288,8 @@ def fit_curvature_potential(
             raise ValueError(f"{name} must be a finite number >= 0, not {value!r}")
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be at least 1, not {max_steps!r}")
+    if not (np.isfinite(gradient_tol) and 0 < gradient_tol < 1):
+        raise ValueError(f"gradient_tol must be a number in (0, 1), not {gradient_tol!r}")
     if solver == "newton":
         if newton is False or loss != "vertices":
             raise ValueError("solver='newton' is the joint Newton method alone; it needs "
@@ -335,6 +353,10 @@ def fit_curvature_potential(
         return loss
 
     mass = vertex_areas(source) if rho_on == "vertex" else face_areas(source)
+    pairs = _Pairs(jnp.arange(source.n_vertices), y, w, radius)
+    regularizer = _regularizer_rows(source, edge_w, size_w) if (smoothness or size) else None
+    objective = _TrueObjective(source, pairs, regularizer, spin_options)
+    g0 = objective.gradient_norm(rho0)
     newton_residuals, steps, name = None, 0, solver
     if newton:
         record(0.5 * jnp.sum(residual(rho0, None)**2))
@@ -345,12 +367,19 @@ def fit_curvature_potential(
         if outcome.converged or solver == "newton":
             return _fit_result(source, outcome.rho, residual, y, weights, steps,
                                outcome.converged, history, "newton", newton_residuals,
-                               spin_options)
+                               spin_options, objective, g0)
         name = f"newton+{solver}"
         # the better start: a stalled Newton iterate can be worse than the initial guess
         if float(jnp.sum(residual(jnp.asarray(outcome.rho), None)**2)) < float(
                 jnp.sum(residual(rho0, None)**2)):
             rho0 = jnp.asarray(outcome.rho)
+    if solver == "sparse_gauss_newton":
+        out = _sparse_gauss_newton(source, rho0, pairs, regularizer=regularizer,
+                                   gradient_tol=gradient_tol, g0=g0, max_steps=int(max_steps),
+                                   on_step=lambda rho, f, ratio: record(f), **spin_options)
+        return _fit_result(source, out.rho, residual, y, weights, steps + out.steps,
+                           out.reason == "stationary", history, name, newton_residuals,
+                           spin_options, objective, g0, gradient=out.gradient)
     if solver == "bfgs":
         sol = optx.minimise(loss_logged, optx.BFGS(rtol=tol, atol=atol), rho0,
                             max_steps=max_steps, throw=False)
@@ -373,7 +402,7 @@ def fit_curvature_potential(
         sol = optx.least_squares(scaled, opt, rho0, max_steps=max_steps, throw=False)
     return _fit_result(source, sol.value, residual, y, weights,
                        steps + int(sol.stats["num_steps"]), sol.result == optx.RESULTS.successful,
-                       history, name, newton_residuals, spin_options)
+                       history, name, newton_residuals, spin_options, objective, g0)
 
 
 def _recorder(progress):
@@ -470,12 +499,15 @@ def _fit_correspondence_free(source, target, loss, init, tol, atol, max_steps, p
         rho=np.asarray(final.rho), vertices=np.asarray(placed), loss=value,
         distance=float(np.sqrt(max(value, 0.0))), steps=int(sol.stats["num_steps"]),
         converged=bool(sol.result == optx.RESULTS.successful), history=history,
-        solver=f"bfgs ({loss})", gradient_ratio=g1 / g0 if g0 > 0 else 0.0)
+        solver=f"bfgs ({loss})", gradient_ratio=g1 / g0 if g0 > 0 else 0.0,
+        stationary=bool((g1 / g0 if g0 > 0 else 0.0) <= STATIONARY_RATIO))
 
 
 def _fit_result(source, rho, residual, y, weights, steps, converged, history, solver,
-                newton_residuals, spin_options) -> FitResult:
+                newton_residuals, spin_options, objective, g0, gradient=None) -> FitResult:
     final = spin_transform(source, rho, **spin_options)
+    gradient = objective.gradient_norm(jnp.asarray(rho)) if gradient is None else gradient
+    ratio = gradient / g0 if g0 > 0 else 0.0
     r = residual(jnp.asarray(rho), None)
     aligned, _ = procrustes_align(final.vertices, y, weights)
     return FitResult(
@@ -488,6 +520,8 @@ def _fit_result(source, rho, residual, y, weights, steps, converged, history, so
         history=history,
         solver=solver,
         newton_residuals=newton_residuals,
+        gradient_ratio=float(ratio),
+        stationary=bool(ratio <= STATIONARY_RATIO),
     )
 
 
@@ -527,10 +561,54 @@ def _equations_in_lam(lam, rho, gamma, *args):
     return _spin_equations(rho, lam, gamma, *args)
 
 
-@jax.jit
-def _joint_residual(x, gamma, source: Mesh, rhs_target, mass, scales):
-    """:func:`_spin_equations` for vertex ρ and ``E λ = γ M_V λ``, with ``x = (ρ, λ)`` (V, 5)."""
-    return _spin_equations(x[:, 0], x[:, 1:], gamma, source, rhs_target, mass, mass, scales)
+class _SpinEquations:
+    """The local spin equations of :func:`_spin_equations` with their sparse Jacobian.
+
+    Prepared once per source and options (colourings, Jacobian structure); ``linearize``
+    returns the rows (V, 7) and their Jacobian in ``(ρ, λ, γ)`` (7V × (n_ρ + 4V + 1)), ρ per
+    vertex or per face, ``m = M_V`` (generalised) or 1 in the eigen rows.
+    """
+
+    def __init__(self, source: Mesh, rho_on: str, generalized: bool):
+        t = source.topology
+        self.source, self.V = source, source.n_vertices
+        self.mass = vertex_areas(source)
+        self.eig_mass = self.mass if generalized else jnp.ones_like(self.mass)
+        self.root = jnp.sqrt(self.mass)[:, None]
+        adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
+        V = self.V
+        if rho_on == "vertex":
+            rho_structure = adjacency
+        else:  # row i depends on the faces of its 1-ring
+            faces = np.asarray(t.faces)
+            incidence = sp.coo_matrix((np.ones(faces.size), (faces.reshape(-1),
+                                       np.repeat(np.arange(len(faces)), 3))), shape=(V, len(faces)))
+            rho_structure = ((adjacency + sp.eye(V)) @ incidence).tocsr()
+        self.jac_rho = VertexLocalJacobian(_equations_in_rho, rho_structure, 1)
+        self.jac_lam = VertexLocalJacobian(_equations_in_lam, adjacency, 4)
+        self._diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
+        self.rho_on = rho_on
+
+    def scales(self, rho, lam, rhs):
+        """Per-block scales making each block's typical size 1 (shape rows, eigen rows)."""
+        e_diag = spin_matrix_blocks(self.source, rho, self.rho_on)[self._diagonal, 0]  # E is Hermitian
+        return jnp.stack((1.0 / jnp.linalg.norm(rhs / self.root),
+                          1.0 / jnp.linalg.norm(e_diag[:, None] * lam / self.root)))
+
+    def _args(self, rhs, scales):
+        return (self.source, rhs, self.mass, self.eig_mass, scales)
+
+    def value(self, rho, lam, gamma, rhs, scales):
+        return _equations_in_lam(lam, rho, gamma, *self._args(rhs, scales))
+
+    def linearize(self, rho, lam, gamma, rhs, scales):
+        args = self._args(rhs, scales)
+        value, j_rho = self.jac_rho(rho[:, None], lam, gamma, *args)
+        _, j_lam = self.jac_lam(lam, rho, gamma, *args)
+        d_gamma = np.zeros((self.V, 7))
+        d_gamma[:, 3:] = -np.asarray(scales[1] * self.eig_mass[:, None] * lam / self.root)
+        J = sp.hstack([j_rho, j_lam, sp.csr_matrix(d_gamma.reshape(-1, 1))]).tocsr()
+        return np.asarray(value).reshape(-1), J
 
 
 @dataclasses.dataclass
@@ -578,30 +656,13 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
     generalized = spin_options.get("generalized")
     generalized = preset["generalized"] if generalized is None else generalized
     start = spin_transform(source, rho, **spin_options)
-    mass = vertex_areas(source)
-    eig_mass = mass if generalized else jnp.ones_like(mass)
-    aligned, _ = procrustes_align(jnp.asarray(target_vertices), start.vertices, mass)
+    eqs = _SpinEquations(source, rho_on, generalized)
+    aligned, _ = procrustes_align(jnp.asarray(target_vertices), start.vertices, eqs.mass)
     rhs_target = apply_cotan_laplacian(source, aligned)
     b = poisson_rhs(source, transform_edges(source, start.lam))
     lam = start.lam * jnp.sqrt(jnp.vdot(b, rhs_target) / jnp.vdot(b, b))
-    t = source.topology
-    root = jnp.sqrt(mass)[:, None]
-    diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
-    e_diag = spin_matrix_blocks(source, start.rho, rho_on)[diagonal, 0]  # real: E is Hermitian
-    scales = jnp.stack((1.0 / jnp.linalg.norm(rhs_target / root),
-                        1.0 / jnp.linalg.norm(e_diag[:, None] * lam / root)))
-    adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
+    scales = eqs.scales(start.rho, lam, rhs_target)
     V, n_rho = source.n_vertices, start.rho.shape[0]
-    if rho_on == "vertex":
-        rho_structure = adjacency
-    else:  # row i depends on the faces of its 1-ring
-        faces = np.asarray(t.faces)
-        incidence = sp.coo_matrix((np.ones(faces.size), (faces.reshape(-1),
-                                   np.repeat(np.arange(len(faces)), 3))), shape=(V, n_rho))
-        rho_structure = ((adjacency + sp.eye(V)) @ incidence).tocsr()
-    jac_rho = VertexLocalJacobian(_equations_in_rho, rho_structure, 1)
-    jac_lam = VertexLocalJacobian(_equations_in_lam, adjacency, 4)
-    args = (source, rhs_target, mass, eig_mass, scales)
     rows = _normalization_rows(source, rho_on, spin_options.get("normalize") or preset["normalize"])
     constraints = np.hstack([rows, np.zeros((len(rows), 4 * V + 1))])
 
@@ -609,17 +670,10 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
         return jnp.asarray(x[:n_rho]), jnp.asarray(x[n_rho:-1].reshape(V, 4)), x[-1]
 
     def equations(x):
-        rho, lam, gamma = split(x)
-        return np.asarray(_equations_in_lam(lam, rho, gamma, *args)).reshape(-1)
+        return np.asarray(eqs.value(*split(x), rhs_target, scales)).reshape(-1)
 
     def linearize(x):
-        rho, lam, gamma = split(x)
-        value, j_rho = jac_rho(rho[:, None], lam, gamma, *args)
-        _, j_lam = jac_lam(lam, rho, gamma, *args)
-        d_gamma = np.zeros((V, 7))
-        d_gamma[:, 3:] = -np.asarray(scales[1] * eig_mass[:, None] * lam / root)
-        J = sp.hstack([j_rho, j_lam, sp.csr_matrix(d_gamma.reshape(-1, 1))]).tocsr()
-        return np.asarray(value).reshape(-1), J
+        return eqs.linearize(*split(x), rhs_target, scales)
 
     x0 = np.concatenate([np.asarray(start.rho), np.asarray(lam).reshape(-1),
                          [float(start.eigenvalue)]])
@@ -627,6 +681,216 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
         equations, linearize, x0, constraints, tol=tol, max_steps=max_steps,
         on_step=None if on_step is None else (lambda x: on_step(jnp.asarray(x[:n_rho]))))
     return _NewtonOutcome(outcome.x[:n_rho], outcome.residuals, outcome.converged)
+
+
+# -- all-at-once sparse Gauss–Newton on the aligned distance -----------------------------------
+class _Pairs(eqx.Module):
+    """The objective's correspondences: fit vertex ``index[k]`` against ``points[k]``.
+
+    ``½ min_{s,R,t} Σ_k w_k |s R x_{index_k} + t − p_k|² / scale²`` with ``Σ w = 1``: the
+    M_V-weighted vertex distance (``index`` = all vertices), or a Chamfer assignment.
+    """
+
+    index: jax.Array
+    points: jax.Array
+    weights: jax.Array
+    scale: jax.Array
+
+
+@jax.jit
+def _pairs_residual(x, pairs: _Pairs):
+    """Aligned residual rows (K, 3) and the alignment ``(s, R, t)`` (Procrustes, optimal)."""
+    xs = x[pairs.index]
+    aligned, similarity = procrustes_align(xs, pairs.points, pairs.weights)
+    return jnp.sqrt(pairs.weights)[:, None] * (aligned - pairs.points) / pairs.scale, similarity
+
+
+def _pairs_loss(x, pairs: _Pairs):
+    """``½ Σ w |A x − p|² / scale²`` at the optimal similarity ``A``. Held fixed under
+    differentiation, which gives the exact gradient: ``A`` is a minimiser (envelope theorem)."""
+    xs = x[pairs.index]
+    _, (s, rot, t) = procrustes_align(jax.lax.stop_gradient(xs), pairs.points, pairs.weights)
+    r = jnp.sqrt(pairs.weights)[:, None] * (s * xs @ rot.T + t - pairs.points) / pairs.scale
+    return 0.5 * jnp.sum(r**2)
+
+
+@functools.lru_cache(maxsize=16)
+def _objective_gradient(spin_items: tuple):
+    """``ρ ↦ (f, ∇_ρ f)`` of the true objective ``f = pairs loss(spin_transform(ρ)) + ½‖Gρ‖²``
+    (autodiff through the spin transformation), compiled once per spin options."""
+    spin_options = dict(spin_items)
+
+    def f(rho, source, pairs, reg_rows, reg_cols, reg_vals, reg_zero):
+        x = spin_transform(source, rho, **spin_options).vertices
+        reg = reg_zero.at[reg_rows].add(reg_vals * rho[reg_cols])  # G ρ
+        return _pairs_loss(x, pairs) + 0.5 * jnp.sum(reg**2)
+
+    return jax.jit(jax.value_and_grad(f))
+
+
+class _TrueObjective:
+    """The fit's objective ``f(ρ)`` with the regulariser rows ``G`` (sparse, or None)."""
+
+    def __init__(self, source: Mesh, pairs: _Pairs, regularizer, spin_options):
+        G = sp.coo_matrix((0, 1)) if regularizer is None else sp.coo_matrix(regularizer)
+        self._args = (source, pairs, jnp.asarray(G.row, jnp.int32),
+                      jnp.asarray(G.col, jnp.int32), jnp.asarray(G.data, jnp.float64),
+                      jnp.zeros(G.shape[0]))
+        self._value_and_grad = _objective_gradient(tuple(sorted(spin_options.items())))
+
+    def value_and_gradient(self, rho):
+        return self._value_and_grad(jnp.asarray(rho), *self._args)
+
+    def gradient_norm(self, rho) -> float:
+        return float(jnp.linalg.norm(self.value_and_gradient(rho)[1]))
+
+
+def _regularizer_rows(source: Mesh, edge_w, size_w) -> sp.csr_matrix:
+    """Rows ``G`` with ``G ρ`` the regulariser part of the residual (edges, then vertices)."""
+    edges = np.asarray(source.topology.edges)
+    ew, V = np.asarray(edge_w), source.n_vertices
+    k = np.arange(len(edges))
+    smooth = sp.csr_matrix((np.concatenate([ew, -ew]), (np.concatenate([k, k]),
+                            np.concatenate([edges[:, 0], edges[:, 1]]))), shape=(len(edges), V))
+    return sp.vstack([smooth, sp.diags(np.asarray(size_w))]).tocsr()
+
+
+@dataclasses.dataclass
+class _AlignedOutcome:
+    rho: np.ndarray
+    steps: int
+    history: list  # (step, seconds, objective) after every accepted step
+    gradient: float  # ‖∇_ρ f‖ at the returned ρ
+    reason: str
+
+
+def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
+                         gradient_tol: float, g0: float, max_steps: int = 100,
+                         constraint_weight: float = 1e6, on_step=None,
+                         **spin_options) -> _AlignedOutcome:
+    """Minimise the aligned distance ``f(ρ)`` over exact spin transformations (Gauss–Newton).
+
+    All at once (unknowns ρ, λ, γ and the positions x): the objective rows
+    ``√w (s R x + t − p) / scale`` (similarity ``(s, R, t)`` from the current Procrustes
+    alignment, held fixed over a step: λ's free scale and rotation and the translation of x
+    move the shape by every similarity, so none is lost), the Poisson equation
+    ``C x = b(λ)`` (Eq. 4.8) and the eigen equation ``E(ρ) λ = γ m λ`` (Eq. 4.4) as local rows
+    weighted by ``constraint_weight`` relative to the objective, the regulariser rows ``G ρ``
+    and the normalisation ``A ρ = 0`` (dense, Woodbury). One sparse Cholesky solve of the damped
+    normal equations per step (:class:`qsa_jax._newton.DampedNormalEquations`), the damping
+    on ρ alone in the M_V metric (the constraint rows would freeze any column they are
+    damped in). Only the step in ρ is kept: each trial ρ is projected by an exact
+    :func:`spin_transform` and accepted by a backtracking line search on the true objective
+    ``f``, so every iterate is an exact spin transformation. Stops when
+    ``‖∇_ρ f‖ ≤ gradient_tol · g0`` (stationary), when a step no longer decreases ``f``, or
+    after ``max_steps``. The similarity is re-fitted at every trial (variable projection).
+    """
+    clock = time.perf_counter()
+    rho_on = spin_options.get("rho_on", "vertex")
+    preset = CONVENTIONS[spin_options.get("conventions", "qsa_jax")]
+    generalized = spin_options.get("generalized")
+    generalized = preset["generalized"] if generalized is None else generalized
+    normalize = spin_options.get("normalize") or preset["normalize"]
+    eqs = _SpinEquations(source, rho_on, generalized)
+    V = source.n_vertices
+    n_rho = V if rho_on == "vertex" else source.n_faces
+    t = source.topology
+    G = sp.csr_matrix((0, n_rho)) if regularizer is None else sp.csr_matrix(regularizer)
+    objective = _TrueObjective(source, pairs, regularizer, spin_options)
+    laplacian = sp.csr_matrix((np.asarray(cotan_laplacian_values(source)),
+                               (t.pattern_rows, t.pattern_cols)), shape=(V, V))
+    rows = _normalization_rows(source, rho_on, normalize)
+    n = n_rho + 4 * V + 1 + 3 * V
+    constraints = np.hstack([rows, np.zeros((len(rows), n - n_rho))])
+    rho_mass = np.asarray(eqs.mass if rho_on == "vertex" else face_areas(source))
+    rho_mass = rho_mass / rho_mass.sum()
+    root = np.sqrt(np.asarray(eqs.mass))
+
+    def project(rho):
+        """The exact state at ρ: spin transformation, λ scaled to its raw positions, f."""
+        res = spin_transform(source, rho, **spin_options)
+        x = res.vertices
+        rhs = apply_cotan_laplacian(source, x)
+        b = poisson_rhs(source, transform_edges(source, res.lam))
+        lam = res.lam * jnp.sqrt(jnp.vdot(b, rhs) / jnp.vdot(b, b))  # C x = b(λ) exactly
+        r, similarity = _pairs_residual(x, pairs)
+        value = 0.5 * float(jnp.sum(r**2)) + 0.5 * float(np.sum((G @ np.asarray(res.rho))**2))
+        return dict(rho=res.rho, lam=lam, gamma=res.eigenvalue, x=x, rhs=rhs, r=r,
+                    similarity=similarity, f=value)
+
+    state = project(jnp.asarray(rho0))
+    # f depends on ρ only through its normalisation: iterate on the normalised ρ
+    grad_norm = objective.gradient_norm(state["rho"])
+    history = [(0, time.perf_counter() - clock, state["f"])]
+    normal = DampedNormalEquations()
+    index = np.asarray(pairs.index)
+    K = index.size
+    sqrt_w = np.sqrt(np.asarray(pairs.weights)) / float(pairs.scale)
+    count = np.bincount(index, weights=sqrt_w**2, minlength=V)  # objective weight per vertex
+    mu, reason, steps = 1e-2, "max_steps", 0
+    for steps in range(1, max_steps + 1):
+        if grad_norm <= gradient_tol * g0:
+            reason, steps = "stationary", steps - 1
+            break
+        s, rot, _ = state["similarity"]
+        scales = eqs.scales(state["rho"], state["lam"], state["rhs"])
+        # the constraint rows, weighted so that their x-columns weigh constraint_weight² times
+        # the objective's (per vertex, the median)
+        pois = np.asarray(laplacian.power(2).T @ (1.0 / np.asarray(eqs.mass))) * float(scales[0])**2
+        c = constraint_weight * np.sqrt(np.median(count[count > 0]) * float(s)**2 / np.median(pois))
+        value, J_spin = eqs.linearize(state["rho"], state["lam"], state["gamma"], state["rhs"],
+                                      c * scales)
+        # the shape rows' x-block: −c s₀ C / √M per coordinate
+        J_x = sp.kron((sp.diags(-c * float(scales[0]) / root) @ laplacian), sp.eye(3))
+        # rows of J_spin are vertex-major (7 per vertex): embed the x-block in the first 3
+        J_x7 = _embed_rows(J_x, V, 7, 3)
+        J_con = sp.hstack([J_spin, J_x7]).tocsr()
+        obj_vals = (sqrt_w[:, None, None] * float(s) * np.asarray(rot)[None]).reshape(-1)
+        kk, a, bb = np.meshgrid(np.arange(K), np.arange(3), np.arange(3), indexing="ij")
+        J_obj = sp.csr_matrix((obj_vals, ((3 * kk + a).ravel(),
+                               (n_rho + 4 * V + 1 + 3 * index[kk] + bb).ravel())), shape=(3 * K, n))
+        J_reg = sp.hstack([G, sp.csr_matrix((G.shape[0], n - n_rho))])
+        J = sp.vstack([J_con, J_obj, J_reg]).tocsr()
+        residual = np.concatenate([value, np.asarray(state["r"]).reshape(-1),
+                                   G @ np.asarray(state["rho"])])
+        damping = np.zeros(n)
+        damping[:n_rho] = float(s)**2 * rho_mass  # objective rows per unit radius
+        z = np.concatenate([np.asarray(state["rho"]), np.asarray(state["lam"]).reshape(-1),
+                            [float(state["gamma"])], np.asarray(state["x"]).reshape(-1)])
+        normal.linearize(J, residual, rows=constraints, row_values=constraints @ z,
+                         damping=damping, floor=0.0)
+        trial = None
+        while trial is None:
+            d_rho = jnp.asarray(normal.step(mu)[:n_rho])
+            alpha = 1.0
+            for _ in range(6):
+                candidate = project(state["rho"] + alpha * d_rho)
+                if candidate["f"] < state["f"]:
+                    trial = candidate
+                    break
+                alpha *= 0.5
+            if trial is None:
+                if mu >= 1e6:
+                    break
+                mu *= 100  # damp harder (one more solve of the same factorisation pattern)
+        if trial is None:
+            reason, steps = "no_decrease", steps - 1
+            break
+        mu = max(mu / 10, 1e-12) if alpha == 1.0 else min(mu * 10, 1e6)
+        state = trial
+        grad_norm = objective.gradient_norm(state["rho"])
+        history.append((steps, time.perf_counter() - clock, state["f"]))
+        if on_step:
+            on_step(state["rho"], state["f"], grad_norm / g0)
+    return _AlignedOutcome(np.asarray(state["rho"]), steps, history, grad_norm, reason)
+
+
+def _embed_rows(block: sp.spmatrix, V: int, width: int, first: int) -> sp.csr_matrix:
+    """Place the rows of ``block`` (V·first rows, vertex-major) as the first ``first`` of
+    ``width`` rows per vertex."""
+    coo = sp.coo_matrix(block)
+    rows = (coo.row // first) * width + coo.row % first
+    return sp.csr_matrix((coo.data, (rows, coo.col)), shape=(V * width, block.shape[1]))
 
 
 __getattr__ = moved(__name__, {"RecoveryResult": "qsa_jax.inverse",

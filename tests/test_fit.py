@@ -188,29 +188,27 @@ def test_distance2_coloring_separates_two_hop_neighbours(bumpy):
 
 
 def test_joint_jacobian_matches_dense_autodiff(bumpy):
-    """The coloured sparse Jacobian of the joint Newton equations against dense jax.jacfwd."""
+    """The coloured sparse Jacobian of the spin equations (ρ, λ, γ) against dense jax.jacfwd."""
     import jax
     import jax.numpy as jnp
-    import scipy.sparse as sp
 
-    from qsa_jax._sparse_jacobian import VertexLocalJacobian
-    from qsa_jax.fit import _joint_residual
+    from qsa_jax.fit import _SpinEquations
 
-    t, V = bumpy.topology, bumpy.n_vertices
-    mass = geometry.vertex_areas(bumpy)
+    V = bumpy.n_vertices
     rng = np.random.default_rng(5)
     rhs = jnp.asarray(rng.standard_normal((V, 3)))
-    args = (bumpy, rhs, mass, jnp.array([0.7, 1.3]))
+    scales = jnp.array([0.7, 1.3])
+    eqs = _SpinEquations(bumpy, "vertex", True)
+    rho, lam = jnp.asarray(rng.standard_normal(V)), jnp.asarray(rng.standard_normal((V, 4)))
 
-    def fn(z, gamma):
-        return _joint_residual(z, gamma, *args)
+    def fn(z):
+        return eqs.value(z[:V], z[V:-1].reshape(V, 4), z[-1], rhs, scales).reshape(-1)
 
-    x = jnp.asarray(rng.standard_normal((V, 5)))
-    adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
-    value, J = VertexLocalJacobian(_joint_residual, adjacency, 5)(x, 0.3, *args)
-    dense = np.asarray(jax.jacfwd(lambda z: fn(z, 0.3))(x)).reshape(V * 7, V * 5)
-    direct = np.asarray(fn(x, 0.3))
-    np.testing.assert_allclose(np.asarray(value), direct, atol=1e-13 * np.abs(direct).max())
+    z = jnp.concatenate([rho, lam.reshape(-1), jnp.array([0.3])])
+    value, J = eqs.linearize(rho, lam, 0.3, rhs, scales)
+    dense = np.asarray(jax.jacfwd(fn)(z))
+    direct = np.asarray(fn(z))
+    np.testing.assert_allclose(value, direct, atol=1e-13 * np.abs(direct).max())
     np.testing.assert_allclose(J.toarray(), dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
 
 
@@ -233,8 +231,13 @@ def test_fit_reports_an_honest_loss_on_noisy_targets(bumpy):
     for sigma in (1e-3, 1e-2):
         noisy = clean + np.random.default_rng(1).standard_normal(clean.shape) * sigma * radius
         fit = fit_curvature_potential(bumpy, noisy, max_steps=12)
-        # Newton on the spin equations stalls (no ρ reaches a noisy shape); LM goes on
-        assert fit.solver == "newton+levenberg_marquardt"
+        # Newton on the spin equations stalls (no ρ reaches a noisy shape); the sparse
+        # Gauss–Newton on the aligned distance goes on
+        assert fit.solver == "newton+sparse_gauss_newton"
+        # the clean shape is feasible: the fit ends at or below its distance to the target
+        clean_to_noisy = float(shape_distance(clean, noisy, geometry.vertex_areas(
+            Mesh(noisy, bumpy.topology))))
+        assert fit.distance <= clean_to_noisy
         assert fit.newton_residuals[-1] > 10 * sigma * 1e-3
         # the reported distance is recomputed from the returned ρ
         recomputed = float(shape_distance(spin_transform(bumpy, fit.rho, normalize="none").vertices,
@@ -251,7 +254,8 @@ def test_target_outside_the_conformal_class_wolf_poses():
     """wolf0 → wolf1 is near-isometric, not conformal: fitted as well as possible, residual reported."""
     source = _unit(shared_mesh("tosca_wolf0.off"))
     target = shared_mesh("tosca_wolf1.off")
-    fit = fit_curvature_potential(source, target, max_steps=3, cg_max_steps=20)
+    fit = fit_curvature_potential(source, target, max_steps=3, cg_max_steps=20,
+                                  solver="levenberg_marquardt")
     start = float(shape_distance(spin_transform(source, half_density_potential(
         source, Mesh(target.vertices, source.topology))).vertices, target.vertices,
         geometry.vertex_areas(target)))
@@ -455,4 +459,74 @@ def test_correspondence_free_fit_approaches_a_target_with_other_faces(loss):
         np.testing.assert_allclose(fit.loss, 0.5 * d.min(1).mean() + 0.5 * d.min(0).mean(),
                                    rtol=1e-9)
         assert abs(float(chamfer_distance(fit.vertices, target)) - fit.loss) < 1e-12
+
+
+
+# -- unreachable targets: the all-at-once sparse Gauss–Newton ---------------------------------
+def _fd_gradient_norm(source, target, rho, h=1e-6):
+    """‖∇_ρ ½ d²‖ by central differences of the true objective (shape_distance), per entry."""
+    w = geometry.vertex_areas(Mesh(target, source.topology))
+
+    def f(r):
+        return 0.5 * float(shape_distance(spin_transform(source, r, warm_start=False).vertices,
+                                          target, w)) ** 2
+
+    grad = np.empty(len(rho))
+    for i in range(len(rho)):
+        e = np.zeros(len(rho))
+        e[i] = h
+        grad[i] = (f(rho + e) - f(rho - e)) / (2 * h)
+    return np.linalg.norm(grad)
+
+
+@pytest.fixture(scope="module")
+def crane_target_ico2():
+    """An icosphere (162 V) and a Crane-convention target: E λ = γ λ, ρ as given, which no ρ
+    reaches exactly with the default (generalised) options."""
+    s = trimesh.creation.icosphere(2)
+    source = Mesh(s.vertices, s.faces)
+    rho = _smooth_rho(source, 2.0)
+    target = spin_transform(source, rho, generalized=False, normalize="none").vertices
+    return source, np.asarray(target)
+
+
+def test_true_objective_gradient_matches_finite_differences(crane_target_ico2):
+    from qsa_jax.fit import _Pairs, _TrueObjective
+
+    source, target = crane_target_ico2
+    w = geometry.vertex_areas(Mesh(target, source.topology))
+    pairs = _Pairs(np.arange(source.n_vertices), target, w / np.sum(w),
+                   geometry.rms_radius(target, w))
+    rho = np.asarray(half_density_potential(source, Mesh(target, source.topology)))
+    value, grad = _TrueObjective(source, pairs, None, {}).value_and_gradient(rho)
+    d = float(shape_distance(spin_transform(source, rho).vertices, target, w))
+    np.testing.assert_allclose(float(value), 0.5 * d**2, rtol=1e-10)
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        v = rng.standard_normal(len(rho))
+        h = 1e-5
+        fd = (0.5 * float(shape_distance(spin_transform(source, rho + h * v).vertices, target, w))**2
+              - 0.5 * float(shape_distance(spin_transform(source, rho - h * v).vertices, target, w))**2) / (2 * h)
+        np.testing.assert_allclose(float(np.asarray(grad) @ v), fd, rtol=1e-5)
+
+
+def test_unreachable_target_is_fitted_to_a_stationary_point(crane_target_ico2):
+    """Default options on a Crane-convention target: Newton stalls, the sparse Gauss–Newton
+    stops stationary; the gradient ratio against finite differences of the true objective."""
+    source, target = crane_target_ico2
+    rho0 = np.asarray(half_density_potential(source, Mesh(target, source.topology)))
+    fit = fit_curvature_potential(source, target)
+    start = float(shape_distance(spin_transform(source, rho0).vertices, target,
+                                 geometry.vertex_areas(Mesh(target, source.topology))))
+    print(f"{fit.solver}: distance {start:.3e} → {fit.distance:.3e}, gradient ratio "
+          f"{fit.gradient_ratio:.2e} in {fit.steps} steps")
+    assert fit.solver == "newton+sparse_gauss_newton"
+    assert fit.stationary and fit.converged and fit.gradient_ratio <= 1e-4
+    assert fit.distance < 0.1 * start
+    ratio = _fd_gradient_norm(source, target, fit.rho) / _fd_gradient_norm(source, target, rho0)
+    assert ratio <= 1e-4
+    np.testing.assert_allclose(ratio, fit.gradient_ratio, rtol=0.05)
+    # every accepted step decreased the loss
+    losses = [loss for _, _, loss in fit.history]
+    assert losses[-1] == min(losses)
 
