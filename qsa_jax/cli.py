@@ -313,8 +313,9 @@ def cmd_fit(args):
         progress=lambda e: _log(f"evaluation {e.step:3d}: loss {e.value:.6e}"))
     _save_scalar(out, np.asarray(fit.rho))
     print(f"{fit.solver}: {fit.steps} steps, {'converged' if fit.converged else 'NOT converged'}; "
-          f"loss {fit.loss:.3e}; distance to target {fit.distance:.3e} (relative to radius) "
-          f"→ {out}")
+          f"loss {fit.loss:.3e}; distance to target {fit.distance:.3e} (relative to radius); "
+          f"gradient ratio {fit.gradient_ratio:.1e} "
+          f"({'stationary' if fit.stationary else 'NOT stationary'}) → {out}")
     fitted = source.with_vertices(fit.vertices)
     if out_mesh:
         _save_mesh(out_mesh, fitted)
@@ -527,8 +528,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="ρ file, one value per vertex (.txt or .npy)")
     c.add_argument("--out-mesh", help="also write the fitted mesh")
     c.add_argument("--png", help="also render the fitted mesh coloured by ρ")
-    c.add_argument("--solver", default="levenberg_marquardt",
-                   choices=("levenberg_marquardt", "gauss_newton", "bfgs"))
+    c.add_argument("--solver", default="sparse_gauss_newton",
+                   choices=("sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs"),
+                   help="solver after a Newton stall (default: sparse Gauss-Newton on the "
+                        "aligned distance, to a stationary point)")
     c.add_argument("--max-steps", type=_number(int, 1), default=30,
                    help="iteration limit of Newton and of the solver (>= 1)")
     c.add_argument("--smoothness", type=_number(float, 0), default=0.0,
