@@ -41,6 +41,30 @@ def spin_eigen_defect(mesh, rho, lam: Float[Array, "V 4"], gamma, mass: Float[Ar
     return e_lam - gamma * mass[:, None] * lam
 
 
+def _normal_matrix(J: sp.csr_matrix) -> sp.coo_matrix:
+    """``JᵀJ`` (COO) on the structural pattern of ``J``, explicit zeros kept.
+
+    SciPy's sparse product drops entries that are exactly zero (a zero stored in ``J``, or a
+    cancellation), so the pattern of ``J.T @ J`` could change with the values, and with it the
+    cached symbolic factorisation. The product of ``J``'s structure (ones at its stored
+    entries) gives the structural pattern; the values of ``JᵀJ`` are placed on it.
+    """
+    structure = J.copy()
+    structure.data = np.ones_like(structure.data)
+    S = (structure.T @ structure).tocsr()
+    S.sort_indices()
+    N = (J.T @ J).tocsr()
+    N.sort_indices()
+    n = np.int64(S.shape[1])
+    s_rows = np.repeat(np.arange(S.shape[0], dtype=np.int64), np.diff(S.indptr))
+    n_rows = np.repeat(np.arange(N.shape[0], dtype=np.int64), np.diff(N.indptr))
+    position = np.searchsorted(s_rows * n + S.indices, n_rows * n + N.indices)
+    out = S.tocoo()
+    out.data = np.zeros(S.nnz)
+    out.data[position] = N.data
+    return out
+
+
 class DampedNormalEquations:
     """Marquardt-damped Gauss–Newton steps ``min ‖J δ + r‖² + ‖A δ + a‖² + μ ‖W^½ δ‖²``.
 
@@ -76,7 +100,7 @@ class DampedNormalEquations:
         self._rows = np.zeros((0, n)) if rows is None else np.atleast_2d(rows)
         values = np.zeros(0) if row_values is None else np.atleast_1d(row_values)
         self._g = J.T @ np.asarray(r) + self._rows.T @ values
-        normal = (J.T @ J).tocoo()
+        normal = _normal_matrix(J)
         p = self._pattern
         if p is None or not (np.array_equal(p.rows, normal.row)
                              and np.array_equal(p.cols, normal.col)):

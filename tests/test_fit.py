@@ -530,3 +530,18 @@ def test_unreachable_target_is_fitted_to_a_stationary_point(crane_target_ico2):
     losses = [loss for _, _, loss in fit.history]
     assert losses[-1] == min(losses)
 
+
+
+def test_normal_matrix_keeps_the_structural_pattern():
+    """JᵀJ against the dense product, on a pattern that does not depend on zero values."""
+    import scipy.sparse as sp
+
+    from qsa_jax._newton import _normal_matrix
+
+    J = sp.random(300, 80, density=0.05, random_state=1, format="csr")
+    zeroed = J.copy()
+    zeroed.data[::7] = 0.0  # stored zeros: SciPy's product would drop their entries
+    a, b = _normal_matrix(J), _normal_matrix(zeroed)
+    np.testing.assert_array_equal(a.row, b.row)
+    np.testing.assert_array_equal(a.col, b.col)
+    np.testing.assert_allclose(b.toarray(), zeroed.toarray().T @ zeroed.toarray(), atol=1e-14)
