@@ -12,8 +12,14 @@ Solvers:
   the local equations ``C y = b(λ)`` (Poisson, Eq. 4.8, with the target in it) and
   ``E(ρ) λ = γ M_V λ`` (Eq. 4.4), a sparse Jacobian from coloured JVPs, one sparse Cholesky
   solve per step. Host-side code: it factors a sparse matrix, which optimistix descents cannot.
-* ``solver="levenberg_marquardt"`` (default after a Newton stall), ``"gauss_newton"`` and
-  ``"bfgs"``: optimistix, matrix-free (:mod:`qsa_jax._descent`).
+* ``solver="sparse_gauss_newton"`` (default after a Newton stall, i.e. for targets no spin
+  transformation reaches): Gauss–Newton on the aligned distance itself, all at once in ρ, λ, γ
+  and the positions (the Poisson and eigen equations as heavily weighted local rows), one
+  sparse Cholesky solve per step, every trial an exact spin transformation accepted by the true
+  objective; it stops where ``‖∇_ρ f‖`` has fallen to ``gradient_tol`` of its start
+  (:func:`_sparse_gauss_newton`).
+* ``"levenberg_marquardt"``, ``"gauss_newton"`` and ``"bfgs"``: optimistix, matrix-free
+  (:mod:`qsa_jax._descent`).
 
 Sign conventions are those of :func:`qsa_jax.spin_transform`. Measurements and the reasons for
 these choices are in ``docs/numerics.md`` ("Fitting").
