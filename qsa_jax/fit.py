@@ -824,26 +824,14 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
         return dict(rho=res.rho, lam=lam, gamma=res.eigenvalue, x=x, rhs=rhs, r=r,
                     similarity=similarity, f=value)
 
-    state = project(jnp.asarray(rho0))
-    # f depends on ρ only through its normalisation: iterate on the normalised ρ
-    grad_norm = objective.gradient_norm(state["rho"])
-    history = [(0, time.perf_counter() - clock, state["f"])]
-    normal = DampedNormalEquations()
-    index = np.asarray(pairs.index)
-    K = index.size
-    sqrt_w = np.sqrt(np.asarray(pairs.weights)) / float(pairs.scale)
-    count = np.bincount(index, weights=sqrt_w**2, minlength=V)  # objective weight per vertex
-    mu, reason, steps = 1e-2, "max_steps", 0
-    for steps in range(1, max_steps + 1):
-        if grad_norm <= gradient_tol * g0:
-            reason, steps = "stationary", steps - 1
-            break
+    def linearize(state, weight):
+        """The damped normal equations of the all-at-once rows at an exact state."""
         s, rot, _ = state["similarity"]
         scales = eqs.scales(state["rho"], state["lam"], state["rhs"])
-        # the constraint rows, weighted so that their x-columns weigh constraint_weight² times
+        # the constraint rows, weighted so that their x-columns weigh weight² times
         # the objective's (per vertex, the median)
         pois = np.asarray(laplacian.power(2).T @ (1.0 / np.asarray(eqs.mass))) * float(scales[0])**2
-        c = constraint_weight * np.sqrt(np.median(count[count > 0]) * float(s)**2 / np.median(pois))
+        c = weight * np.sqrt(np.median(count[count > 0]) * float(s)**2 / np.median(pois))
         value, J_spin = eqs.linearize(state["rho"], state["lam"], state["gamma"], state["rhs"],
                                       c * scales)
         # the shape rows' x-block: −c s₀ C / √M per coordinate
@@ -865,9 +853,47 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
                             [float(state["gamma"])], np.asarray(state["x"]).reshape(-1)])
         normal.linearize(J, residual, rows=constraints, row_values=constraints @ z,
                          damping=damping, floor=0.0)
+
+    state = project(jnp.asarray(rho0))
+    # f depends on ρ only through its normalisation: iterate on the normalised ρ
+    gradient = objective.value_and_gradient(state["rho"])[1]
+    grad_norm = float(jnp.linalg.norm(gradient))
+    history = [(0, time.perf_counter() - clock, state["f"])]
+    normal = DampedNormalEquations()
+    index = np.asarray(pairs.index)
+    K = index.size
+    sqrt_w = np.sqrt(np.asarray(pairs.weights)) / float(pairs.scale)
+    count = np.bincount(index, weights=sqrt_w**2, minlength=V)  # objective weight per vertex
+    mu, reason, steps = 1e-2, "max_steps", 0
+    for steps in range(1, max_steps + 1):
+        if grad_norm <= gradient_tol * g0:
+            reason, steps = "stationary", steps - 1
+            break
+        boost = 1.0
+        linearize(state, constraint_weight)
         trial = None
         while trial is None:
-            d_rho = jnp.asarray(normal.step(mu)[:n_rho])
+            d_rho = None
+            if boost is not None:
+                d_rho = jnp.asarray(normal.step(mu)[:n_rho])
+                if float(gradient @ d_rho) >= 0:
+                    # an ascent direction: the step left the constraints (eigenvalues of E
+                    # close to γ make λ cheap to move); weight them harder and solve again,
+                    # as far as the factorisation stays positive definite
+                    boost = boost * 100 if boost < 1e4 else None
+                    try:
+                        if boost is not None:
+                            linearize(state, boost * constraint_weight)
+                            normal.step(mu)  # factors now: an indefinite matrix raises here
+                            continue
+                    except linalg.FactorizationError:
+                        boost = None
+                    linearize(state, constraint_weight)
+                    d_rho = None
+            if d_rho is None:  # steepest descent in the M_V metric, 10 % of ρ's size at most
+                d_rho = -gradient / rho_mass
+                d_rho = d_rho * 0.1 * max(1.0, float(jnp.abs(state["rho"]).max())) / float(
+                    jnp.abs(d_rho).max())
             alpha = 1.0
             for _ in range(6):
                 candidate = project(state["rho"] + alpha * d_rho)
@@ -876,7 +902,7 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
                     break
                 alpha *= 0.5
             if trial is None:
-                if mu >= 1e6:
+                if mu >= 1e6 or boost is None:
                     break
                 mu *= 100  # damp harder (one more solve of the same factorisation pattern)
         if trial is None:
@@ -884,7 +910,8 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
             break
         mu = max(mu / 10, 1e-12) if alpha == 1.0 else min(mu * 10, 1e6)
         state = trial
-        grad_norm = objective.gradient_norm(state["rho"])
+        gradient = objective.value_and_gradient(state["rho"])[1]
+        grad_norm = float(jnp.linalg.norm(gradient))
         history.append((steps, time.perf_counter() - clock, state["f"]))
         if on_step:
             on_step(state["rho"], state["f"], grad_norm / g0)
