@@ -86,7 +86,7 @@ JOBS: dict[str, dict] = {
     "spectrum": {"k": 20, "dirac_k": 8, "n_times": 16, "n_energies": 16},
     "spin": {"rho_on": "vertex", "normalize": "mean", "placement": "area", "tol": 1e-10,
              "max_steps": 200},
-    "fit": {"solver": "levenberg_marquardt", "max_steps": 30, "smoothness": 0.0},
+    "fit": {"solver": "sparse_gauss_newton", "max_steps": 30, "smoothness": 0.0},
     "aiap": {"weight": None, "formulation": "potential", "solver": None, "max_steps": None},
     "encode": {},
 }
@@ -318,11 +318,12 @@ def _job_options(job: str, options: dict | None) -> dict:
         for key in merged:
             _positive_int(merged[key], f"spectrum option {key}")
     from .aiap import _SOLVERS  # the solver lists live with the solvers
+    from .fit import _SOLVERS as _FIT_SOLVERS
 
     _AIAP_SOLVERS = tuple(dict.fromkeys(s for names in _SOLVERS.values() for s in names))
     choices = {"spin": {"rho_on": ("vertex", "face"), "normalize": ("mean", "project", "none"),
                         "placement": ("area", "unit_radius", "none")},
-               "fit": {"solver": ("levenberg_marquardt", "gauss_newton", "bfgs", "newton")},
+               "fit": {"solver": _FIT_SOLVERS},
                "aiap": {"formulation": ("potential", "sphere"),
                         "solver": (None,) + _AIAP_SOLVERS}}.get(job, {})
     for key, allowed in choices.items():
