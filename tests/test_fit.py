@@ -105,8 +105,9 @@ def test_levenberg_marquardt_round_trip_on_a_sphere_like_mesh(bumpy):
     """ρ_true → target = spin(source, ρ_true) → fit by LM alone (no Newton), 642 vertices."""
     rho_true = 2 * np.sin(2 * bumpy.vertices[:, 0]) * np.cos(3 * bumpy.vertices[:, 1]) + bumpy.vertices[:, 2]
     target = spin_transform(bumpy, np.asarray(rho_true))
-    fit = fit_curvature_potential(bumpy, target.mesh, max_steps=18, cg_max_steps=60,
-                                  precondition="laplacian", newton=False)
+    fit = fit_curvature_potential(bumpy, target.mesh, solver="levenberg_marquardt",
+                                  max_steps=18, cg_max_steps=60, precondition="laplacian",
+                                  newton=False)
     rho_ref = np.asarray(target.rho)
     rel = np.sqrt(np.mean((fit.rho - rho_ref) ** 2) / np.mean(rho_ref**2))
     print(f"bumpy sphere round trip: {fit.steps} steps, distance {fit.distance:.2e}, "
@@ -140,7 +141,8 @@ def test_levenberg_marquardt_on_a_real_mesh():
     """spot (2.9k V): eight LM steps from Eq. 3.6 take the distance from 5.6e-2 to ≈ 5e-5."""
     source = _unit(shared_mesh("crane_spot.obj"))
     target = spin_transform(source, _smooth_rho(source, 1.5))
-    fit = fit_curvature_potential(source, target.mesh, max_steps=8, newton=False)
+    fit = fit_curvature_potential(source, target.mesh, solver="levenberg_marquardt", max_steps=8,
+                                  newton=False)
     start = np.sqrt(2 * fit.history[0][2])
     print(f"spot: distance {start:.2e} → {fit.distance:.2e} in {fit.steps} steps")
     assert start > 0.05
