@@ -123,6 +123,17 @@ class DampedNormalEquations:
         return -z
 
 
+def backtrack(trial_at, f0: float, tries: int, shrink: float):
+    """Trials at α = 1, shrink, shrink², … until one decreases f below ``f0`` (at most
+    ``tries``): ``(α, trial, trials made)``; the last trial if none does."""
+    alpha = 1.0
+    for made in range(1, tries + 1):
+        trial = trial_at(alpha)
+        if trial["f"] < f0 or made == tries:
+            return alpha, trial, made
+        alpha *= shrink
+
+
 @dataclasses.dataclass
 class NewtonOutcome:
     """Result of :func:`constrained_gauss_newton`.

@@ -87,7 +87,7 @@ from jaxtyping import Array, Float
 
 from . import linalg
 from . import quaternion as quat
-from ._newton import DampedNormalEquations, spin_eigen_defect
+from ._newton import DampedNormalEquations, backtrack, spin_eigen_defect
 from .linalg._cache import value_digest
 from .linalg._solve import host_factor as linalg_host_factor
 from ._sparse_jacobian import VertexLocalJacobian
@@ -877,17 +877,6 @@ def _project_state(mesh: Mesh, lam, rho, rho_t, weight, ref, mean_free: bool):
     return lam, k, energy + weight * misfit, energy, misfit
 
 
-def _backtrack(trial_at, f0: float, tries: int, shrink: float):
-    """Trials at α = 1, shrink, shrink², … until one decreases f below ``f0`` (at most
-    ``tries``): ``(α, trial, trials made)``; the last trial if none does."""
-    alpha = 1.0
-    for made in range(1, tries + 1):
-        trial = trial_at(alpha)
-        if trial["f"] < f0 or made == tries:
-            return alpha, trial, made
-        alpha *= shrink
-
-
 def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, eigen_weight,
                             spin_options, progress):
     """Levenberg–Marquardt on the joint residuals, each trial projected onto λ(ρ′) exactly."""
@@ -929,8 +918,8 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
         per_vertex[:, 1:] = per_vertex[:, 1:].sum(1, keepdims=True)
         normal_equations.linearize(J, value, damping=damping)
         d_rho = jnp.asarray(normal_equations.step(mu)[0:5 * V:5])
-        alpha, trial, tries = _backtrack(lambda a: exact(state["rho"] + a * d_rho), state["f"],
-                                         6, 0.5)
+        alpha, trial, tries = backtrack(lambda a: exact(state["rho"] + a * d_rho), state["f"],
+                                        6, 0.5)
         evaluations += tries
         if not trial["f"] < state["f"]:
             reason, steps = "line_search", steps - 1
@@ -1161,7 +1150,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
             reason, steps = "energy", steps - 1
             break
         lam_step = system.dlam(delta)
-        alpha, trial, tries = _backtrack(
+        alpha, trial, tries = backtrack(
             lambda a: evaluate(state["rho"] + a * jnp.asarray(delta),
                                jnp.asarray(system.lam + a * lam_step)), state["f"], 4, 0.25)
         evaluations += tries

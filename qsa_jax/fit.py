@@ -57,7 +57,7 @@ from .geometry import (
     vertex_areas,
     vertex_normals,
 )
-from ._newton import DampedNormalEquations, constrained_gauss_newton, spin_eigen_defect
+from ._newton import DampedNormalEquations, backtrack, constrained_gauss_newton, spin_eigen_defect
 from ._sparse_jacobian import VertexLocalJacobian
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
 from .spin import CONVENTIONS, poisson_rhs, spin_transform, transform_edges
@@ -894,13 +894,10 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
                 d_rho = -gradient / rho_mass
                 d_rho = d_rho * 0.1 * max(1.0, float(jnp.abs(state["rho"]).max())) / float(
                     jnp.abs(d_rho).max())
-            alpha = 1.0
-            for _ in range(6):
-                candidate = project(state["rho"] + alpha * d_rho)
-                if candidate["f"] < state["f"]:
-                    trial = candidate
-                    break
-                alpha *= 0.5
+            alpha, candidate, _ = backtrack(lambda a: project(state["rho"] + a * d_rho),
+                                            state["f"], 6, 0.5)
+            if candidate["f"] < state["f"]:
+                trial = candidate
             if trial is None:
                 if mu >= 1e6 or boost is None:
                     break
