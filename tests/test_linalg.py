@@ -392,6 +392,35 @@ def test_smallest_eigenpair_matches_dense(name):
     assert int(info.iterations) > 0 and int(info.n_solves) >= int(info.iterations)
 
 
+def test_smallest_eigenpair_runtime_shift():
+    # shift = -sigma just below gamma: the same pair (dense reference) in fewer solves, one
+    # compilation for every shift under jit, an indefinite shift falls back to the default,
+    # and the derivative does not depend on the shift
+    pattern, qv, _ = quaternion_matrix(60, seed=4, connection=True, shift=0.05)
+    mass = np.random.default_rng(4).random(60) + 0.5
+    ev, _ = dense_eig(pattern, qv, mass)
+    traces = []
+
+    @jax.jit
+    def pair(q, shift):
+        traces.append(1)
+        lam, gamma, info = la.smallest_eigenpair(pattern, q, mass, shift=shift, warm_start=False)
+        return gamma, info.n_solves
+
+    la.reset_counters()
+    g_default, n_default = pair(qv, np.float64(np.nan))
+    g_near, n_near = pair(qv, -(ev[0] - 1e-3 * (ev[4] - ev[0])))
+    assert len(traces) == 1 and la.counters()["shift_fallbacks"] == 0
+    for g in (g_default, g_near):
+        assert abs(float(g) - ev[0]) <= 1e-9 * ev[0]
+    assert int(n_near) <= 4 < int(n_default)
+    g_bad, _ = pair(qv, -(ev[0] + 0.5 * (ev[4] - ev[0])))  # E - sigma M indefinite
+    assert abs(float(g_bad) - ev[0]) <= 1e-9 * ev[0] and la.counters()["shift_fallbacks"] == 1
+    grads = [jax.grad(lambda q, s=s: la.smallest_eigenpair(pattern, q, mass, shift=s)[1])(qv)
+             for s in (None, -(ev[0] - 1e-3 * (ev[4] - ev[0])))]
+    np.testing.assert_allclose(grads[1], grads[0], rtol=1e-7, atol=1e-10)
+
+
 def test_smallest_eigenpair_singular_operator():
     # flat connection, no shift: E is singular with kernel = constant quaternions
     pattern, qv, _ = quaternion_matrix(30, seed=10, connection=True, flat=True, shift=0.0)

@@ -46,6 +46,7 @@ class _Counters:
     adjoint_iterations: int = 0  # PCG iterations of eigenpair backward passes (host)
     eigen_cache_hits: int = 0  # smallest_eigenpair calls answered from the result cache
     warm_starts: int = 0  # smallest_eigenpair calls started from the previous eigenvector
+    shift_fallbacks: int = 0  # smallest_eigenpair shifts found not positive definite (default used)
 
 
 COUNTERS = _Counters()

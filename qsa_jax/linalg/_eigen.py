@@ -25,6 +25,7 @@ from jaxtyping import Array, Float, Int
 from ._backends import get_backend
 from ._blas import limited
 from ._cache import CACHE, COUNTERS, EIGEN, LOCK, value_digest
+from ._errors import FactorizationError
 from ._iterative import combine, hdot, inverse_iteration, lanczos, lobpcg, pcg, relative_residual
 from ._jaxutil import check_on_fail, device_check, host_call, host_fail, require_x64
 from ._linear import SymmetricOp, apply_symmetric
@@ -50,7 +51,6 @@ class _EigenProblem:
     max_iter: int
     block_size: int
     method: str
-    shift: float | None
     on_fail: str
     use_x0: bool
     adjoint_tol: float
@@ -65,10 +65,12 @@ class _Ops(NamedTuple):
     floor: object  # 1 / sum(m)
 
 
-def _tau(problem, diag_e, mass, xp):
-    if problem.shift is not None:
-        return problem.shift
-    return 1e-8 * xp.mean(diag_e) / xp.mean(mass)
+def _tau(diag_e, mass, shift, xp):
+    """``tau`` of the factored ``E + tau M``: ``shift``, or (NaN) the default ``1e-8 mean(diag E) / mean(m)``."""
+    default = 1e-8 * xp.mean(diag_e) / xp.mean(mass)
+    if xp is np:
+        return float(shift) if np.isfinite(shift) else default
+    return jnp.where(jnp.isnan(shift), default, shift)
 
 
 class _HostMatrix:
@@ -161,11 +163,13 @@ class _Precond:
         return float((h[-1] / h[0]) ** (1.0 / (len(h) - 1)))
 
 
-def _host_ops(problem: _EigenProblem, qvalues, mass, ekey: str | None = None):
+def _host_ops(problem: _EigenProblem, qvalues, mass, shift, ekey: str | None = None):
     """Host operators; returns ``(ops, factor_key)``.
 
     The preconditioner is the cached factor of these values, else the factor that a
-    forward pass used for them (alias), else factored on first use.
+    forward pass used for them (alias), else factored on first use. A given ``shift`` is
+    factored at once, and if ``E + shift M`` is not positive definite (the shift lies
+    above ``-gamma``) the default shift is used instead.
     """
     pattern, backend = problem.pattern, problem.backend
     if not np.all(mass > 0):
@@ -180,7 +184,7 @@ def _host_ops(problem: _EigenProblem, qvalues, mass, ekey: str | None = None):
 
     e = _host_matrix(pattern, entries, ekey)
     mvec = np.repeat(mass, 2)
-    tau = _tau(problem, e.diag, mass, np)
+    tau = _tau(e.diag, mass, shift, np)
     diag = tau * mvec
     fkey = ekey + value_digest(diag)
     assemble = (lambda: e.shifted(diag)) if backend.triangle == "lower" else None
@@ -195,6 +199,12 @@ def _host_ops(problem: _EigenProblem, qvalues, mass, ekey: str | None = None):
         alias = EIGEN.alias((pattern.digest, backend, fkey))
         if alias is not None:
             precond.factor = CACHE.lookup(backend, structure, alias)
+    if precond.factor is None and np.isfinite(shift):
+        try:
+            precond.factor = fresh()
+        except FactorizationError:
+            COUNTERS.shift_fallbacks += 1
+            return _host_ops(problem, qvalues, mass, np.nan, ekey)
     return _Ops(e.matvec, mvec, precond, 1.0 / mass.sum()), fkey
 
 
@@ -202,14 +212,14 @@ def _factor_structure(problem):
     return problem.pattern.complex_structure(problem.backend.triangle == "lower")
 
 
-def _device_ops(problem: _EigenProblem, qvalues, mass) -> tuple[_Ops, object]:
+def _device_ops(problem: _EigenProblem, qvalues, mass, shift) -> tuple[_Ops, object]:
     be, pattern = problem.backend, problem.pattern
     (rows, cols), n = pattern.complex_coords, 2 * pattern.n_blocks
     entries = pattern.complex_entries(qvalues)
     matvec = partial(coo_matvec, rows, cols, entries, n=n)
     mvec = jnp.repeat(mass, 2)
     diag = coo_diagonal(rows, cols, entries, n)
-    tau = _tau(problem, diag, mass, jnp)
+    tau = _tau(diag, mass, shift, jnp)
     inv_d = (1.0 / (diag + tau * mvec))[:, None]
     shifted = lambda x: matvec(x) + tau * mvec[:, None] * x  # noqa: E731
     jacobi = lambda r: inv_d * r  # noqa: E731
@@ -308,10 +318,10 @@ def _warm_start(problem, ops, qvalues, last):
     return x[:, None]
 
 
-def _host_forward(problem, qvalues, mass, x0):
+def _host_forward(problem, qvalues, mass, x0, shift):
     with LOCK, limited():
         ekey = value_digest(qvalues)
-        rkey = (problem, ekey, value_digest(mass), value_digest(x0) if problem.use_x0 else None)
+        rkey = (problem, ekey, value_digest(mass), value_digest(x0) if problem.use_x0 else None, float(shift))
         hit = EIGEN.result(rkey)
         if hit is not None:  # identical call: the same answer without iterating
             COUNTERS.eigen_cache_hits += 1
@@ -321,7 +331,7 @@ def _host_forward(problem, qvalues, mass, x0):
         last = EIGEN.last(wkey) if auto else None
         if last is not None and not np.array_equal(last["mass"], mass):
             last = None
-        ops, fkey = _host_ops(problem, qvalues, mass, ekey)
+        ops, fkey = _host_ops(problem, qvalues, mass, shift, ekey)
         y0 = _warm_start(problem, ops, qvalues, last)
         warm = y0 is not None
         if not warm:
@@ -377,11 +387,11 @@ def _adjoint(problem, ops: _Ops, lam, gamma, gbar, precond, xp):
     return complex_to_quaternion(proj(res.x)[:, 0]), res
 
 
-def _host_adjoint(problem, qvalues, mass, lam, gamma, gbar):
+def _host_adjoint(problem, qvalues, mass, shift, lam, gamma, gbar):
     if not mass.any():
         return np.zeros(gbar.shape)  # placeholder linearisation (see _PseudoInverse)
     with LOCK, limited():
-        ops, _ = _host_ops(problem, qvalues, mass)  # factor: cache hit from the forward pass
+        ops, _ = _host_ops(problem, qvalues, mass, shift)  # factor: cache hit from the forward pass
         w, res = _adjoint(problem, ops, lam, gamma, gbar, ops.precond, np)
         COUNTERS.adjoint_iterations += int(res.iterations)
     if not res.converged:
@@ -389,7 +399,7 @@ def _host_adjoint(problem, qvalues, mass, lam, gamma, gbar):
     return w
 
 
-def _forward(problem: _EigenProblem, qvalues, mass, x0):
+def _forward(problem: _EigenProblem, qvalues, mass, x0, shift):
     if problem.backend.on_host:
         v = problem.pattern.n_blocks
         shapes = (
@@ -398,29 +408,30 @@ def _forward(problem: _EigenProblem, qvalues, mass, x0):
             jax.ShapeDtypeStruct((3,), jnp.float64),
         )
         # The whole eigensolve is one callback (callbacks hold the GIL: keep them coarse).
-        return host_call(partial(_host_forward, problem), shapes, qvalues, mass, x0, vmap_method="sequential")
-    lam, gamma, info, ok = _device_forward(problem, qvalues, mass, x0)
+        return host_call(partial(_host_forward, problem), shapes, qvalues, mass, x0, shift, vmap_method="sequential")
+    lam, gamma, info, ok = _device_forward(problem, qvalues, mass, x0, shift)
     lam = device_check(lam, ok, info[1], _fail_message(problem), problem.on_fail)
     return lam, gamma, info
 
 
 @partial(jax.jit, static_argnums=0)  # jitted so that eager calls compile once per problem
-def _device_forward(problem, qvalues, mass, x0):
-    return _run(problem, _device_ops(problem, qvalues, mass)[0], _initial_block(problem, x0, jnp), jnp)
+def _device_forward(problem, qvalues, mass, x0, shift):
+    return _run(problem, _device_ops(problem, qvalues, mass, shift)[0], _initial_block(problem, x0, jnp), jnp)
 
 
 @partial(jax.jit, static_argnums=0)
-def _device_adjoint(problem, qvalues, mass, lam, gamma, gbar):
-    ops, jacobi = _device_ops(problem, qvalues, mass)
+def _device_adjoint(problem, qvalues, mass, shift, lam, gamma, gbar):
+    ops, jacobi = _device_ops(problem, qvalues, mass, shift)
     w, res = _adjoint(problem, ops, lam, gamma, gbar, jacobi, jnp)
     return w, res.converged, res.residual
 
 
-def _solve_adjoint(problem: _EigenProblem, qvalues, mass, lam, gamma, gbar):
+def _solve_adjoint(problem: _EigenProblem, qvalues, mass, shift, lam, gamma, gbar):
     if problem.backend.on_host:
         out = jax.ShapeDtypeStruct(lam.shape, jnp.float64)
-        return host_call(partial(_host_adjoint, problem), out, qvalues, mass, lam, gamma, gbar, vmap_method="sequential")
-    w, ok, residual = _device_adjoint(problem, qvalues, mass, lam, gamma, gbar)
+        return host_call(partial(_host_adjoint, problem), out, qvalues, mass, shift, lam, gamma, gbar,
+                         vmap_method="sequential")
+    w, ok, residual = _device_adjoint(problem, qvalues, mass, shift, lam, gamma, gbar)
     return device_check(w, ok, residual, _adjoint_message(problem), problem.on_fail)
 
 
@@ -431,7 +442,7 @@ class _PseudoInverse(SymmetricOp):
     ``w = K t`` solves ``(E - gamma M) w = Q^T t`` with ``U^T M w = 0`` (projected PCG, the
     forward factor as preconditioner).  ``K`` is symmetric in the Euclidean inner product
     (``Q F^+ Q^T`` with ``F`` symmetric), so it is its own transpose: the same callback
-    serves the JVP and the VJP.  Residuals: ``(qvalues, mass, lam, gamma)``.  An all-zero
+    serves the JVP and the VJP.  Residuals: ``(qvalues, mass, shift, lam, gamma)``.  An all-zero
     ``mass`` (a zero-filled placeholder linearisation, as optimistix's Gauss-Newton
     family builds and evaluates) maps every tangent to zero instead of raising.
     """
@@ -450,14 +461,14 @@ def _is_zero(t) -> bool:
 
 
 @partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _eigenpair(problem, qvalues, mass, x0):
-    return _forward(problem, qvalues, mass, x0)
+def _eigenpair(problem, qvalues, mass, x0, shift):
+    return _forward(problem, qvalues, mass, x0, shift)
 
 
 def _eigenpair_jvp(problem, primals, tangents):
-    qvalues, mass, x0 = primals
-    dq, dm, _ = tangents
-    lam, gamma, info = _eigenpair(problem, qvalues, mass, x0)
+    qvalues, mass, x0, shift = primals  # the pair does not depend on x0 or the shift (to tol)
+    dq, dm, _, _ = tangents
+    lam, gamma, info = _eigenpair(problem, qvalues, mass, x0, shift)
     if _is_zero(dq) and _is_zero(dm):
         return (lam, gamma, info), (jnp.zeros_like(lam), jnp.zeros_like(gamma), jnp.zeros_like(info))
     # r = (dE - gamma dM) lam; dE lam is the Hermitian-part matvec of the tangent blocks.
@@ -474,7 +485,7 @@ def _eigenpair_jvp(problem, primals, tangents):
         r = r - gamma * dm[:, None] * lam
         dnorm = 0.5 * jnp.sum(dm * lam2)  # lam^T dM lam / 2
     dgamma = jnp.sum(lam * r)
-    w = apply_symmetric(_PseudoInverse(problem), (qvalues, mass, lam, gamma), r)
+    w = apply_symmetric(_PseudoInverse(problem), (qvalues, mass, shift, lam, gamma), r)
     dlam = -w - dnorm * lam  # no component along lam i, lam j, lam k (gauge convention)
     return (lam, gamma, info), (dlam, dgamma, jnp.zeros_like(info))
 
@@ -532,8 +543,13 @@ def smallest_eigenpair(
         E (:func:`qsa_jax.linalg._iterative.lanczos`): 10-20 % fewer solves than
         LOBPCG and little work besides, warm-started automatically (module
         docstring).  ``"inverse"`` is plain inverse iteration, kept as a baseline.
-    shift : float, optional
+    shift : float or scalar array, optional
         ``tau`` in the factored ``E + tau M``; default ``1e-8 mean(diag E) / mean(m)``.
+        A run-time value (it may be traced: a new value does not recompile). With
+        ``tau = -sigma``, ``sigma`` just below the smallest eigenvalue (a prediction of
+        it), shift-invert converges in a few solves; if ``E + tau M`` is then not
+        positive definite, the default is used instead (counted in
+        ``linalg.counters()["shift_fallbacks"]``).
     x0 : (V, 4), optional
         Initial guess (e.g. the previous solution in an optimisation loop).
     on_fail : {"raise", "warn"}
@@ -595,7 +611,6 @@ def smallest_eigenpair(
         max_iter=int(max_iter if max_iter is not None else (2000 if method == "inverse" else 200)),
         block_size=int(block_size),
         method=method,
-        shift=None if shift is None else float(shift),
         on_fail=check_on_fail(on_fail),
         use_x0=x0 is not None,
         adjoint_tol=float(adjoint_tol),
@@ -603,5 +618,6 @@ def smallest_eigenpair(
         warm_start=bool(warm_start),
     )
     x0 = jnp.zeros((v, 4)) if x0 is None else jax.lax.stop_gradient(jnp.asarray(x0, jnp.float64))
-    lam, gamma, info = _eigenpair(problem, qvalues, mass, x0)
+    shift = jnp.asarray(jnp.nan if shift is None else shift, jnp.float64)
+    lam, gamma, info = _eigenpair(problem, qvalues, mass, x0, jax.lax.stop_gradient(shift))
     return lam, gamma, EigenInfo(info[0].astype(jnp.int32), info[1], info[2].astype(jnp.int32))
