@@ -88,8 +88,14 @@ from jaxtyping import Array, Float
 from . import linalg
 from . import quaternion as quat
 from ._newton import DampedNormalEquations, backtrack, spin_eigen_defect
-from .linalg._cache import value_digest
-from .linalg._solve import host_factor as linalg_host_factor
+from ._eigen_tangent import (
+    EigenTangent,
+    diagonal_entries as _diagonal_entries,
+    dirac_face_blocks as _dirac_face_blocks,
+    face_residual as _face_residual,
+    pcg,
+    rho_jacobian,
+)
 from ._sparse_jacobian import VertexLocalJacobian
 from ._options import Progress, progress_callback, renamed
 from ._patterns import scalar_pattern, vertex_pattern
@@ -122,20 +128,6 @@ __all__ = [
 
 # -- the integrability energy and the optimal potential ----------------------------------------
 @jax.jit
-def _dirac_face_blocks(mesh: Mesh) -> Float[Array, "F 3 4"]:
-    p = mesh.vertices[mesh.faces]
-    e = p[:, [2, 0, 1]] - p[:, [1, 2, 0]]  # e[t, c]: edge opposite corner c
-    return quat.from_vector(-e / (2.0 * face_areas(mesh)[:, None, None]))
-
-
-def _face_residual(mesh: Mesh, lam, rho) -> Float[Array, "F 4"]:
-    """``((D − R(ρ)) λ)_t = Σ_{i∈t} (−e_i/(2A_t)) λ_i − ρ_i λ_i / 3`` (Eq. 4.2, 4.3)."""
-    d = _dirac_face_blocks(mesh)
-    lf = lam[mesh.faces]  # (F, 3, 4)
-    return jnp.sum(quat.multiply(d, lf) - rho[mesh.faces][..., None] * lf / 3.0, axis=1)
-
-
-@jax.jit
 def integrability_energy(mesh: Mesh, lam: Float[Array, "V 4"], rho: Float[Array, " V"]):
     """``λᵀ E(ρ) λ = ‖(D − R(ρ)) λ‖²_{M_F}`` (Eq. 4.5 = A† M_F A, errata 1), matrix-free.
 
@@ -160,13 +152,6 @@ def integrability_energy(mesh: Mesh, lam: Float[Array, "V 4"], rho: Float[Array,
     """
     r = _face_residual(mesh, lam, rho)
     return jnp.sum(face_areas(mesh)[:, None] * r**2)
-
-
-@functools.lru_cache(maxsize=32)
-def _diagonal_entries(topology) -> np.ndarray:
-    """Index into the pattern of each vertex's diagonal entry (i, i), ordered by vertex."""
-    idx = np.flatnonzero(topology.pattern_rows == topology.pattern_cols)
-    return idx[np.argsort(topology.pattern_rows[idx])]
 
 
 def _potential_system(mesh: Mesh, lam, weight):
@@ -942,18 +927,6 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
 
 
 # -- "potential" by reduced Gauss–Newton in ρ′ alone, matrix-free CG ------------------------------
-def _left_projector(lam, mass, x):
-    """``Q x = x − λ Σ_j m_j λ̄_j x_j``: remove the M-orthogonal part along ``{λ s : s ∈ ℍ}``."""
-    s = jnp.sum(mass[:, None] * quat.multiply(quat.conjugate(lam), x), axis=0)
-    return x - quat.multiply(lam, s[None])
-
-
-def _right_projector(lam, mass, y):
-    """``Qᵀ y = y − M λ Σ_j λ̄_j y_j`` (Qᵀ of :func:`_left_projector`)."""
-    s = jnp.sum(quat.multiply(quat.conjugate(lam), y), axis=0)
-    return y - mass[:, None] * quat.multiply(lam, s[None])
-
-
 @functools.partial(jax.jit, static_argnames="tol")
 def _eigen_state(mesh: Mesh, rho, x0, tol: float = 1e-10):
     """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``
@@ -964,101 +937,35 @@ def _eigen_state(mesh: Mesh, rho, x0, tol: float = 1e-10):
     return values, lam, gamma, jnp.log(jnp.sum(lam**2, axis=1)), info.residual
 
 
-@jax.jit
-def _shifted_values(mesh: Mesh, values, gamma):
-    """Blocks of ``E − σ M_V`` with σ just below γ: positive definite, and on λ's complement
-    its inverse is ``(E − γ M_V)⁺`` up to a relative ``(γ − σ)/(γ_j − γ)``, γ − σ = 10⁻⁶γ."""
-    mass = vertex_areas(mesh)
-    floor = 1e-8 * jnp.mean(values[_diagonal_entries(mesh.topology), 0]) / jnp.mean(mass)
-    sigma = gamma - jnp.maximum(1e-6 * jnp.abs(gamma), floor)
-    return values.at[_diagonal_entries(mesh.topology), 0].add(-sigma * mass)
-
-
-@jax.jit
-def _face_rho_jacobian(mesh: Mesh, rho, lam):
-    """Per face t, ``∂(E(ρ′)λ)_{t_a} / ∂ρ′_{t_b}`` (F, 3, 3, 4): the face's term of ``E = A†M_F A``.
-
-    ``A = D − R(ρ′)`` (Eq. 4.2, 4.3) gives the face residual ``r_t = Σ_b (d_tb λ_b − ρ′_b λ_b/3)``
-    and ``(Eλ)_a = Σ_{t∋a} A_t (d̄_ta − ρ′_a/3) r_t``, so
-    ``∂_{ρ′_b} = −(A_t/3) [(d̄_ta − ρ′_a/3) λ_b + δ_ab r_t]``.
-    """
-    d = _dirac_face_blocks(mesh)  # (F, 3, 4)
-    lf = lam[mesh.faces]
-    rf = rho[mesh.faces]
-    r = _face_residual(mesh, lam, rho)  # (F, 4)
-    term = quat.multiply(quat.conjugate(d)[:, :, None], lf[:, None]) \
-        - (rf[:, :, None, None] / 3.0) * lf[:, None]
-    term = term + jnp.eye(3)[None, :, :, None] * r[:, None, None]
-    return -(face_areas(mesh) / 3.0)[:, None, None, None] * term
-
-
-@functools.lru_cache(maxsize=8)
-def _rho_jacobian_layout(topology):
-    """CSR layout of ``B = ∂(Eλ)/∂ρ′`` (4V × V) and where each face entry is summed into it."""
-    faces = np.asarray(topology.faces)
-    V = topology.n_vertices
-    a = faces[:, :, None, None]  # row vertex
-    b = faces[:, None, :, None]  # column vertex
-    k = np.arange(4)[None, None, None, :]
-    rows = np.broadcast_to(4 * a + k, (len(faces), 3, 3, 4)).ravel()
-    cols = np.broadcast_to(b, (len(faces), 3, 3, 4)).ravel()
-    keys, inverse = np.unique(rows.astype(np.int64) * V + cols, return_inverse=True)
-    indptr = np.searchsorted(keys // V, np.arange(4 * V + 1))
-    return inverse, (keys % V).astype(np.int32), indptr.astype(np.int32), len(keys)
-
-
 class _GaussNewtonSystem:
     """The Gauss–Newton matrix of (P) at ρ′, matrix-free, on the host.
 
-    ``J = d log|λ|²/dρ′ = −2 diag(1/|λ|²) Λᵀ K B``: ``B = ∂(E(ρ′)λ)/∂ρ′`` (sparse, from
-    :func:`_face_rho_jacobian`) and ``K = Q (E − σM_V)⁻¹ Qᵀ``, the implicit derivative of
-    ``E λ = γ M_V λ`` (Eq. 4.4) on λ's complement (``Q`` removes ``{λs : s ∈ ℍ}``; the δγ and
-    normalisation terms lie in that span, which log|λ|² up to its mean ignores), with
-    ``σ`` just below γ so that ``E − σM_V`` is positive definite and factored once. Each product
-    ``J v`` or ``Jᵀ y`` is one back-substitution.
+    ``J = d log|λ|²/dρ′ = −2 diag(1/|λ|²) Λᵀ K B``: ``B = ∂(E(ρ′)λ)/∂ρ′`` and
+    ``K = Q (E − σM_V)⁻¹ Qᵀ``, the implicit derivative of ``E λ = γ M_V λ`` (Eq. 4.4) on λ's
+    complement (:class:`qsa_jax._eigen_tangent.EigenTangent`; the δγ and normalisation terms
+    lie in ``{λs}``, which log|λ|² up to its mean ignores). Each product ``J v`` or ``Jᵀ y`` is
+    one back-substitution.
     """
 
     def __init__(self, mesh: Mesh, rho, lam, gamma, values, c: float, mean_free: bool):
-        backend = linalg.get_backend(None)
-        if not backend.on_host:
-            raise ValueError("solver='newton_cg' needs a factorisation back end (CHOLMOD or "
-                             "SuperLU); use solver='lbfgs' with backend='jax'")
         self.V = mesh.n_vertices
         self.mass = np.asarray(vertex_areas(mesh))
         self.lam = np.asarray(lam)
         self.lam2 = np.sum(self.lam**2, axis=1)
-        # the M_V-orthonormal basis λ·{1, i, j, k} of λ's span (Σ m|λ|² = 1), and M_V times it
-        U = np.stack([np.asarray(quat.multiply(self.lam, q)).ravel() for q in np.eye(4)], 1)
-        self._span = (U, np.repeat(self.mass, 4)[:, None] * U)
         self.c, self.mean_free = c, mean_free
-        inverse, indices, indptr, nnz = _rho_jacobian_layout(mesh.topology)
-        data = np.bincount(inverse, weights=np.asarray(_face_rho_jacobian(mesh, rho, lam)).ravel(),
-                           minlength=nnz)
-        self.B = sp.csr_matrix((data, indices, indptr), shape=(4 * self.V, self.V))
-        shifted = np.asarray(_shifted_values(mesh, values, gamma))
-        # looked up by key at every use: the cache may have recycled it in between
-        self._factor_args = (backend, vertex_pattern(mesh.topology), shifted)
-        self._key = value_digest(shifted)
-        self._factor()
-
-    def _factor(self):
-        return linalg_host_factor(*self._factor_args, key=self._key)
-
-    def _k(self, x):
-        U, mU = self._span
-        x = (x.ravel() - mU @ (U.T @ x.ravel())).reshape(-1, 4)  # Qᵀ
-        y = linalg.complex_to_quaternion(self._factor().solve(linalg.quaternion_to_complex(x)))
-        return (y.ravel() - U @ (mU.T @ y.ravel())).reshape(-1, 4)  # Q
+        self.B = rho_jacobian(mesh, rho, lam)
+        self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, vertex_areas(mesh),
+                                    "newton_cg")
 
     def dlam(self, v):
         """``δλ = −K B v``."""
-        return -self._k((self.B @ v).reshape(self.V, 4))
+        return self.tangent.dlam(v)
 
     def jv(self, v):
         return 2.0 * np.sum(self.lam * self.dlam(v), axis=1) / self.lam2
 
     def jtv(self, y):
-        return -(self.B.T @ self._k((2.0 * y / self.lam2)[:, None] * self.lam).ravel())
+        return self.tangent.dlam_adjoint((2.0 * y / self.lam2)[:, None] * self.lam)
 
     def _centre(self, x):
         return x - self.mass @ x / self.mass.sum()
@@ -1074,30 +981,6 @@ class _GaussNewtonSystem:
         m = self.mass
         pv = self._centre(v) if self.mean_free else v
         return self.jtv(m * self._centre(self.jv(v))) / m.sum() + self.c * m * (pv + mu * v)
-
-
-def _pcg(apply, b, inverse_diagonal, rtol, max_steps):
-    """Preconditioned CG for ``apply(x) = b`` (SPD), from 0, to relative residual ``rtol``."""
-    x = np.zeros_like(b)
-    r = b.copy()
-    z = inverse_diagonal * r
-    p = z.copy()
-    rz = r @ z
-    target = rtol * np.sqrt(rz)
-    steps = 0
-    while steps < max_steps and np.sqrt(max(rz, 0.0)) > target:
-        hp = np.asarray(apply(p))
-        curvature = p @ hp
-        if not curvature > 0:
-            break
-        alpha = rz / curvature
-        x += alpha * p
-        r -= alpha * hp
-        z = inverse_diagonal * r
-        rz, rz_old = r @ z, rz
-        p = z + (rz / rz_old) * p
-        steps += 1
-    return x, steps
 
 
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
@@ -1137,7 +1020,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
                                     state["values"], c, mean_free)
         g = system.gradient(state["u"], np.asarray(state["rho"] - rho_t))
-        delta, cg_steps = _pcg(lambda v: system.hessian(v, mu), -g,
+        delta, cg_steps = pcg(lambda v: system.hessian(v, mu), -g,
                                1.0 / (c * (1.0 + mu) * mass), cg_tol, 50)
         cg_total += cg_steps
         # model decrease of f at δ: CG from 0 keeps δᵀH_μδ = −gᵀδ, so no further product

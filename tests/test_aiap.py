@@ -544,7 +544,7 @@ def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
     mu = 1e-3
     H = (dense_j.T @ P.T @ np.diag(m) @ P @ dense_j / m.sum() + c * P.T @ np.diag(m) @ P
          + mu * c * np.diag(m))
-    step, _ = aiap._pcg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500)
+    step, _ = aiap.pcg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500)
     ref = np.linalg.solve(H, -g)
     np.testing.assert_allclose(step, ref, atol=1e-4 * np.abs(ref).max())
 

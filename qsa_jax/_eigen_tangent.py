@@ -1,0 +1,206 @@
+"""Tangents of the spin transformation's eigenvector with respect to ρ (implicit differentiation).
+
+The smallest eigenpair of ``E(ρ) λ = γ m λ`` (Eq. 4.4; ``m = M_V`` generalised, ``1``
+otherwise) moves with ρ by ``δλ = −K B δρ`` on λ's complement, where
+``B = ∂(E(ρ)λ)/∂ρ`` (4V × n_ρ, sparse) and ``K = Q (E − σ m)⁻¹ Qᵀ`` with ``Q`` the
+m-orthogonal projector off ``{λ s : s ∈ ℍ}`` and σ just below γ (so ``E − σ m`` is positive
+definite and factored once). The δγ term and λ's normalisation and gauge lie in ``{λ s}``,
+which every user of these tangents ignores (log|λ|² up to its mean in AIAP; the aligned shape
+in the fit, where ``λ s`` moves the shape by a similarity). Each ``δλ`` or its adjoint is one
+back-substitution with the cached factor. Used by AIAP's ``solver="newton_cg"``
+(:mod:`qsa_jax.aiap`) and the fit's (:mod:`qsa_jax._fit_newton_cg`); derivation in
+``docs/aiap.md``.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from jaxtyping import Array, Float
+
+from . import linalg
+from . import quaternion as quat
+from ._newton import spin_eigen_defect
+from ._patterns import vertex_pattern
+from ._sparse_jacobian import VertexLocalJacobian
+from .geometry import face_areas
+from .linalg._cache import value_digest
+from .linalg._solve import host_factor as linalg_host_factor
+from .mesh import Mesh
+
+
+@jax.jit
+def dirac_face_blocks(mesh: Mesh) -> Float[Array, "F 3 4"]:
+    """Per face t and corner c, the Dirac block ``−e_c / (2A_t)`` (Eq. 4.2; e_c opposite c)."""
+    p = mesh.vertices[mesh.faces]
+    e = p[:, [2, 0, 1]] - p[:, [1, 2, 0]]  # e[t, c]: edge opposite corner c
+    return quat.from_vector(-e / (2.0 * face_areas(mesh)[:, None, None]))
+
+
+def face_residual(mesh: Mesh, lam, rho) -> Float[Array, "F 4"]:
+    """``((D − R(ρ)) λ)_t = Σ_{i∈t} (−e_i/(2A_t)) λ_i − ρ_i λ_i / 3`` (Eq. 4.2, 4.3)."""
+    d = dirac_face_blocks(mesh)
+    lf = lam[mesh.faces]  # (F, 3, 4)
+    return jnp.sum(quat.multiply(d, lf) - rho[mesh.faces][..., None] * lf / 3.0, axis=1)
+
+
+@functools.lru_cache(maxsize=32)
+def diagonal_entries(topology) -> np.ndarray:
+    """Index into the pattern of each vertex's diagonal entry (i, i), ordered by vertex."""
+    idx = np.flatnonzero(topology.pattern_rows == topology.pattern_cols)
+    return idx[np.argsort(topology.pattern_rows[idx])]
+
+
+@jax.jit
+def shifted_values(mesh: Mesh, values, gamma, mass):
+    """Blocks of ``E − σ m`` with σ just below γ: positive definite, and on λ's complement
+    its inverse is ``(E − γ m)⁺`` up to a relative ``(γ − σ)/(γ_j − γ)``, γ − σ = 10⁻⁶γ."""
+    floor = 1e-8 * jnp.mean(values[diagonal_entries(mesh.topology), 0]) / jnp.mean(mass)
+    sigma = gamma - jnp.maximum(1e-6 * jnp.abs(gamma), floor)
+    return values.at[diagonal_entries(mesh.topology), 0].add(-sigma * mass)
+
+
+@jax.jit
+def _face_rho_jacobian(mesh: Mesh, rho, lam):
+    """Per face t, ``∂(E(ρ)λ)_{t_a} / ∂ρ_{t_b}`` (F, 3, 3, 4), ρ per vertex: the face's term
+    of ``E = A†M_F A``.
+
+    ``A = D − R(ρ)`` (Eq. 4.2, 4.3) gives the face residual ``r_t = Σ_b (d_tb λ_b − ρ_b λ_b/3)``
+    and ``(Eλ)_a = Σ_{t∋a} A_t (d̄_ta − ρ_a/3) r_t``, so
+    ``∂_{ρ_b} = −(A_t/3) [(d̄_ta − ρ_a/3) λ_b + δ_ab r_t]``.
+    """
+    d = dirac_face_blocks(mesh)  # (F, 3, 4)
+    lf = lam[mesh.faces]
+    rf = rho[mesh.faces]
+    r = face_residual(mesh, lam, rho)  # (F, 4)
+    term = quat.multiply(quat.conjugate(d)[:, :, None], lf[:, None]) \
+        - (rf[:, :, None, None] / 3.0) * lf[:, None]
+    term = term + jnp.eye(3)[None, :, :, None] * r[:, None, None]
+    return -(face_areas(mesh) / 3.0)[:, None, None, None] * term
+
+
+@functools.lru_cache(maxsize=8)
+def _rho_jacobian_layout(topology):
+    """CSR layout of ``B = ∂(Eλ)/∂ρ`` (4V × V) and where each face entry is summed into it."""
+    faces = np.asarray(topology.faces)
+    V = topology.n_vertices
+    a = faces[:, :, None, None]  # row vertex
+    b = faces[:, None, :, None]  # column vertex
+    k = np.arange(4)[None, None, None, :]
+    rows = np.broadcast_to(4 * a + k, (len(faces), 3, 3, 4)).ravel()
+    cols = np.broadcast_to(b, (len(faces), 3, 3, 4)).ravel()
+    keys, inverse = np.unique(rows.astype(np.int64) * V + cols, return_inverse=True)
+    indptr = np.searchsorted(keys // V, np.arange(4 * V + 1))
+    return inverse, (keys % V).astype(np.int32), indptr.astype(np.int32), len(keys)
+
+
+def _eigen_rows_in_face_rho(rho, lam, mesh):
+    return spin_eigen_defect(mesh, rho[:, 0], lam, 0.0, jnp.ones(mesh.n_vertices), "face")
+
+
+@functools.lru_cache(maxsize=8)
+def _face_rho_coloring(topology) -> VertexLocalJacobian:
+    """Coloured JVPs of ``E(ρ)λ`` in ρ per face: row i sees the faces of its 1-ring."""
+    V, faces = topology.n_vertices, np.asarray(topology.faces)
+    adjacency = sp.coo_matrix((np.ones(len(topology.pattern_rows)),
+                               (topology.pattern_rows, topology.pattern_cols)), shape=(V, V))
+    incidence = sp.coo_matrix((np.ones(faces.size), (faces.reshape(-1),
+                               np.repeat(np.arange(len(faces)), 3))), shape=(V, len(faces)))
+    return VertexLocalJacobian(_eigen_rows_in_face_rho, ((adjacency + sp.eye(V)) @ incidence).tocsr(), 1)
+
+
+def rho_jacobian(mesh: Mesh, rho, lam, rho_on: str = "vertex") -> sp.csr_matrix:
+    """``B = ∂(E(ρ)λ)/∂ρ`` (4V × n_ρ, rows vertex-major ``4i + k``), sparse.
+
+    ρ per vertex: the closed form of :func:`_face_rho_jacobian` summed over faces; ρ per face:
+    coloured JVPs of ``E(ρ)λ`` (:class:`qsa_jax._sparse_jacobian.VertexLocalJacobian`).
+    """
+    if rho_on == "face":
+        return _face_rho_coloring(mesh.topology)(jnp.asarray(rho)[:, None], lam, mesh)[1]
+    V = mesh.n_vertices
+    inverse, indices, indptr, nnz = _rho_jacobian_layout(mesh.topology)
+    data = np.bincount(inverse, weights=np.asarray(_face_rho_jacobian(mesh, rho, lam)).ravel(),
+                       minlength=nnz)
+    return sp.csr_matrix((data, indices, indptr), shape=(4 * V, V))
+
+
+class EigenTangent:
+    """``δλ = −K B δρ`` at an eigenpair ``(λ, γ)`` of ``E(ρ) λ = γ m λ``, matrix-free, on the host.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    lam : (V, 4) the eigenvector (any normalisation: ``Q`` is built from it m-orthonormally).
+    values : blocks of ``E(ρ)`` on the vertex pattern (:func:`qsa_jax.dirac.spin_matrix_blocks`).
+    gamma : its eigenvalue.
+    B : ``∂(E(ρ)λ)/∂ρ`` (:func:`rho_jacobian`).
+    mass : (V,) ``m``: M_V for the generalised problem, ones otherwise.
+    solver : the caller's solver name, for the error without a host back end.
+    """
+
+    def __init__(self, mesh: Mesh, lam, values, gamma, B: sp.spmatrix, mass, solver: str):
+        backend = linalg.get_backend(None)
+        if not backend.on_host:
+            raise ValueError(f"solver={solver!r} needs a factorisation back end (CHOLMOD or "
+                             "SuperLU); choose another solver with backend='jax'")
+        self.V = mesh.n_vertices
+        self.lam = np.asarray(lam)
+        m = np.asarray(mass)
+        # the m-orthonormal basis λ·{1, i, j, k} of λ's span, and m times it
+        U = np.stack([np.asarray(quat.multiply(self.lam, q)).ravel() for q in np.eye(4)], 1)
+        U = U / np.sqrt(np.sum(m * np.sum(self.lam**2, axis=1)))
+        self._span = (U, np.repeat(m, 4)[:, None] * U)
+        self.B = B
+        shifted = np.asarray(shifted_values(mesh, values, gamma, jnp.asarray(m)))
+        # looked up by key at every use: the cache may have recycled it in between
+        self._factor_args = (backend, vertex_pattern(mesh.topology), shifted)
+        self._key = value_digest(shifted)
+        self._factor()
+
+    def _factor(self):
+        return linalg_host_factor(*self._factor_args, key=self._key)
+
+    def k(self, x):
+        """``K x = Q (E − σ m)⁻¹ Qᵀ x`` (symmetric), x of shape (V, 4)."""
+        U, mU = self._span
+        x = (x.ravel() - mU @ (U.T @ x.ravel())).reshape(-1, 4)  # Qᵀ
+        y = linalg.complex_to_quaternion(self._factor().solve(linalg.quaternion_to_complex(x)))
+        return (y.ravel() - U @ (mU.T @ y.ravel())).reshape(-1, 4)  # Q
+
+    def dlam(self, v):
+        """``δλ = −K B v`` (V, 4)."""
+        return -self.k((self.B @ v).reshape(self.V, 4))
+
+    def dlam_adjoint(self, w):
+        """``−Bᵀ K w``, the adjoint of :meth:`dlam` (w of shape (V, 4))."""
+        return -(self.B.T @ self.k(np.asarray(w).reshape(self.V, 4)).ravel())
+
+
+def pcg(apply, b, inverse_diagonal, rtol, max_steps):
+    """Preconditioned CG for ``apply(x) = b`` (SPD), from 0, to relative residual ``rtol``.
+
+    Stops early at a direction of non-positive curvature (the iterate so far is returned).
+    """
+    x = np.zeros_like(b)
+    r = b.copy()
+    z = inverse_diagonal * r
+    p = z.copy()
+    rz = r @ z
+    target = rtol * np.sqrt(rz)
+    steps = 0
+    while steps < max_steps and np.sqrt(max(rz, 0.0)) > target:
+        hp = np.asarray(apply(p))
+        curvature = p @ hp
+        if not curvature > 0:
+            break
+        alpha = rz / curvature
+        x += alpha * p
+        r -= alpha * hp
+        z = inverse_diagonal * r
+        rz, rz_old = r @ z, rz
+        p = z + (rz / rz_old) * p
+        steps += 1
+    return x, steps
