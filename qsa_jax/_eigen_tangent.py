@@ -14,6 +14,7 @@ back-substitution with the cached factor. Used by AIAP's ``solver="newton_cg"``
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +29,7 @@ from ._patterns import vertex_pattern
 from ._sparse_jacobian import VertexLocalJacobian
 from .geometry import face_areas
 from .linalg._cache import value_digest
+from .linalg._eigen import shifted_factor
 from .linalg._solve import host_factor as linalg_host_factor
 from .mesh import Mesh
 
@@ -127,6 +129,11 @@ def rho_jacobian(mesh: Mesh, rho, lam, rho_on: str = "vertex") -> sp.csr_matrix:
     return sp.csr_matrix((data, indices, indptr), shape=(4 * V, V))
 
 
+# Largest (γ − σ)/γ at which an eigensolve's factor of E − σm is reused for K: the error of K
+# along the next eigenvector is (γ − σ)/(γ₂ − σ), a few per cent of a Gauss–Newton step.
+_REUSE = 1e-2
+
+
 class EigenTangent:
     """``δλ = −K B δρ`` at an eigenpair ``(λ, γ)`` of ``E(ρ) λ = γ m λ``, matrix-free, on the host.
 
@@ -139,9 +146,14 @@ class EigenTangent:
     B : ``∂(E(ρ)λ)/∂ρ`` (:func:`rho_jacobian`).
     mass : (V,) ``m``: M_V for the generalised problem, ones otherwise.
     solver : the caller's solver name, for the error without a host back end.
+    shift : optional ``-σ`` of the eigensolve that gave ``(λ, γ)`` (``smallest_eigenpair(...,
+        shift=...)``, σ a little below γ): its factor of ``E − σ m`` is then reused, ``K`` being
+        ``(E − γ m)⁺`` up to a relative ``(γ − σ)/(γ_j − σ)``, if ``0 < γ − σ ≤ 10⁻²γ``.
+        Otherwise (or None): σ just below γ (:func:`shifted_values`), factored here.
     """
 
-    def __init__(self, mesh: Mesh, lam, values, gamma, B: sp.spmatrix, mass, solver: str):
+    def __init__(self, mesh: Mesh, lam, values, gamma, B: sp.spmatrix, mass, solver: str,
+                 shift=None):
         backend = linalg.get_backend(None)
         if not backend.on_host:
             raise ValueError(f"solver={solver!r} needs a factorisation back end (CHOLMOD or "
@@ -154,14 +166,19 @@ class EigenTangent:
         U = U / np.sqrt(np.sum(m * np.sum(self.lam**2, axis=1)))
         self._span = (U, np.repeat(m, 4)[:, None] * U)
         self.B = B
-        shifted = np.asarray(shifted_values(mesh, values, gamma, jnp.asarray(m)))
-        # looked up by key at every use: the cache may have recycled it in between
-        self._factor_args = (backend, vertex_pattern(mesh.topology), shifted)
-        self._key = value_digest(shifted)
-        self._factor()
-
-    def _factor(self):
-        return linalg_host_factor(*self._factor_args, key=self._key)
+        pattern = vertex_pattern(mesh.topology)
+        # looked up at every use: the cache may have recycled the factor in between
+        self._factor = None
+        if shift is not None and 0 < float(gamma) + float(shift) <= _REUSE * abs(float(gamma)):
+            try:
+                self._factor = shifted_factor(pattern, np.asarray(values), m, float(shift), backend)
+            except linalg.FactorizationError:  # γ − σ ≤ 0 in round-off
+                pass
+        if self._factor is None:
+            shifted = np.asarray(shifted_values(mesh, values, gamma, jnp.asarray(m)))
+            self._factor = functools.partial(linalg_host_factor, backend, pattern, shifted,
+                                             key=value_digest(shifted))
+            self._factor()
 
     def k(self, x):
         """``K x = Q (E − σ m)⁻¹ Qᵀ x`` (symmetric), x of shape (V, 4)."""
@@ -179,10 +196,21 @@ class EigenTangent:
         return -(self.B.T @ self.k(np.asarray(w).reshape(self.V, 4)).ravel())
 
 
-def pcg(apply, b, inverse_diagonal, rtol, max_steps):
-    """Preconditioned CG for ``apply(x) = b`` (SPD), from 0, to relative residual ``rtol``.
+class CGResult(NamedTuple):
+    x: np.ndarray
+    steps: int
+    curvature: float  # xᵀ A x, for the quadratic model's value without another product
+    boundary: bool  # stopped on the trust-region boundary
 
-    Stops early at a direction of non-positive curvature (the iterate so far is returned).
+
+def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metric=None) -> CGResult:
+    """Preconditioned CG for ``apply(x) = b`` (A SPD), from 0, to relative residual ``rtol``;
+    with ``radius``, Steihaug–Toint: stop where the iterate leaves ``‖x‖_W ≤ radius``
+    (``W = diag(metric)``) and return the point on the boundary.
+
+    CG from 0 increases ``‖x‖_W`` monotonically (W the preconditioner's inverse, as in the
+    callers), so the boundary point is the best model point on the ray, and iterations past
+    the radius are never spent. Also stops at a direction of non-positive curvature.
     """
     x = np.zeros_like(b)
     r = b.copy()
@@ -190,17 +218,34 @@ def pcg(apply, b, inverse_diagonal, rtol, max_steps):
     p = z.copy()
     rz = r @ z
     target = rtol * np.sqrt(rz)
-    steps = 0
+    curvature, steps, boundary = 0.0, 0, False
     while steps < max_steps and np.sqrt(max(rz, 0.0)) > target:
         hp = np.asarray(apply(p))
-        curvature = p @ hp
-        if not curvature > 0:
+        php = p @ hp
+        if not php > 0:
             break
-        alpha = rz / curvature
+        alpha = rz / php
+        xp = x @ (hp)  # xᵀ A p
+        if radius is not None:
+            w = metric
+            xx, xpw, ppw = x @ (w * x), x @ (w * p), p @ (w * p)
+            if xx + 2 * alpha * xpw + alpha**2 * ppw > radius**2:
+                # the τ ≥ 0 with ‖x + τp‖_W = radius
+                alpha = (-xpw + np.sqrt(max(xpw**2 + ppw * (radius**2 - xx), 0.0))) / ppw
+                boundary = True
         x += alpha * p
+        curvature += 2 * alpha * xp + alpha**2 * php
+        steps += 1
+        if boundary:
+            break
         r -= alpha * hp
         z = inverse_diagonal * r
         rz, rz_old = r @ z, rz
         p = z + (rz / rz_old) * p
-        steps += 1
-    return x, steps
+    return CGResult(x, steps, float(curvature), boundary)
+
+
+def pcg(apply, b, inverse_diagonal, rtol, max_steps):
+    """:func:`truncated_cg` without a radius: ``(x, steps)``."""
+    res = truncated_cg(apply, b, inverse_diagonal, rtol, max_steps)
+    return res.x, res.steps

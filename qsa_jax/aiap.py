@@ -93,7 +93,7 @@ from ._eigen_tangent import (
     diagonal_entries as _diagonal_entries,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
-    pcg,
+    truncated_cg,
     rho_jacobian,
 )
 from ._sparse_jacobian import VertexLocalJacobian
@@ -928,12 +928,13 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
 
 # -- "potential" by reduced Gauss–Newton in ρ′ alone, matrix-free CG ------------------------------
 @functools.partial(jax.jit, static_argnames="tol")
-def _eigen_state(mesh: Mesh, rho, x0, tol: float = 1e-10):
-    """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1) started from ``x0``
-    (None: the eigensolver's automatic warm start), and ``u = log |λ|²``."""
+def _eigen_state(mesh: Mesh, rho, mass, x0, shift, tol: float = 1e-10):
+    """Blocks of ``E(ρ′)``, its eigenpair ``E λ = γ M_V λ`` (Σ m|λ|² = 1, ``mass`` = M_V)
+    started from ``x0`` (None: the eigensolver's automatic warm start) with ``E + shift·M_V``
+    factored (NaN: the default shift), and ``u = log |λ|²``."""
     values = spin_matrix_blocks(mesh, rho)
-    lam, gamma, info = linalg.smallest_eigenpair(vertex_pattern(mesh.topology), values,
-                                                 vertex_areas(mesh), x0=x0, tol=tol)
+    lam, gamma, info = linalg.smallest_eigenpair(vertex_pattern(mesh.topology), values, mass,
+                                                 x0=x0, tol=tol, shift=shift)
     return values, lam, gamma, jnp.log(jnp.sum(lam**2, axis=1)), info.residual
 
 
@@ -947,19 +948,24 @@ class _GaussNewtonSystem:
     one back-substitution.
     """
 
-    def __init__(self, mesh: Mesh, rho, lam, gamma, values, c: float, mean_free: bool):
+    def __init__(self, mesh: Mesh, rho, lam, gamma, values, mass, shift, c: float,
+                 mean_free: bool):
         self.V = mesh.n_vertices
-        self.mass = np.asarray(vertex_areas(mesh))
+        self.mass = np.asarray(mass)
         self.lam = np.asarray(lam)
         self.lam2 = np.sum(self.lam**2, axis=1)
         self.c, self.mean_free = c, mean_free
         self.B = rho_jacobian(mesh, rho, lam)
-        self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, vertex_areas(mesh),
-                                    "newton_cg")
+        self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, self.mass, "newton_cg",
+                                    shift=shift)
 
     def dlam(self, v):
         """``δλ = −K B v``."""
         return self.tangent.dlam(v)
+
+    def dgamma(self, v) -> float:
+        """``δγ = λᵀ (B v)`` (Σ m|λ|² = 1), the first-order change of the eigenvalue."""
+        return float(np.sum(self.lam.ravel() * (self.B @ v)))
 
     def jv(self, v):
         return 2.0 * np.sum(self.lam * self.dlam(v), axis=1) / self.lam2
@@ -983,11 +989,21 @@ class _GaussNewtonSystem:
         return self.jtv(m * self._centre(self.jv(v))) / m.sum() + self.c * m * (pv + mu * v)
 
 
+def _trial_shift(gamma: float, dgamma: float) -> float:
+    """``−σ`` for a trial eigensolve: σ below the linearised eigenvalue ``γ + δγ`` by half the
+    predicted change (the neglected second-order term is smaller where the model is trusted)
+    and by at least 10⁻³ of it. Shift-invert then gains a factor ``(γ′ − σ)/(γ₂′ − σ)`` a
+    solve; a σ above the new γ′ is caught by the eigensolver (default shift)."""
+    predicted = gamma + dgamma
+    return -(predicted - max(0.5 * abs(dgamma), 1e-3 * abs(predicted)))
+
+
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
                                progress):
-    """Levenberg–Marquardt on (P) in ρ′ alone: each step a matrix-free CG on the Gauss–Newton
-    system (Jacobian of log|λ|² by implicit differentiation, one factor of the shifted E per
-    step), every trial an exact eigensolve started from the linearised eigenvector."""
+    """Levenberg–Marquardt on (P) in ρ′ alone: each step a truncated (Steihaug–Toint) CG on the
+    Gauss–Newton system (Jacobian of log|λ|² by implicit differentiation), every trial an exact
+    eigensolve started from the linearised eigenvector and shift-inverted just below the
+    linearised γ, whose factor of ``E − σM_V`` then serves the next step's Jacobian."""
     start = time.perf_counter()
     m = vertex_areas(mesh)
     mass = np.asarray(m)
@@ -1003,11 +1019,12 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         misfit = float(mass @ z**2) / (ref if ref > 0 else 1.0)
         return energy + weight * misfit, energy, misfit
 
-    def evaluate(rho, x0):
-        values, lam, gamma, u, _ = _eigen_state(mesh, rho, x0, _EIGEN_TOL)
+    def evaluate(rho, x0, shift=None):
+        values, lam, gamma, u, _ = _eigen_state(mesh, rho, m, x0, np.nan if shift is None
+                                                else shift, _EIGEN_TOL)
         f, energy, misfit = objective(rho, u)
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
-                    misfit=misfit)
+                    misfit=misfit, shift=shift)
 
     state = evaluate(jnp.asarray(rho0), None)  # the eigensolver's own warm start, if any
     history = [(0, time.perf_counter() - start, state["f"])]
@@ -1018,24 +1035,25 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
     mu, reason, steps, evaluations, cg_total = 1e-3, "max_steps", 0, 1, 0
     for steps in range(1, max_steps + 1):
         system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
-                                    state["values"], c, mean_free)
+                                    state["values"], m, state["shift"], c, mean_free)
         g = system.gradient(state["u"], np.asarray(state["rho"] - rho_t))
-        delta, cg_steps = pcg(lambda v: system.hessian(v, mu), -g,
-                               1.0 / (c * (1.0 + mu) * mass), cg_tol, 50)
-        cg_total += cg_steps
-        # model decrease of f at δ: CG from 0 keeps δᵀH_μδ = −gᵀδ, so no further product
+        # Steihaug–Toint CG: iterations past the trust radius are never spent
+        cg = truncated_cg(lambda v: system.hessian(v, mu), -g, 1.0 / (c * (1.0 + mu) * mass),
+                          cg_tol, 50, radius=radius, metric=mass)
+        delta, cg_total = cg.x, cg_total + cg.steps
+        # model decrease of f at δ (g is half the gradient; the damping is not in f's model)
         gd, md = float(g @ delta), float(c * mu * (mass @ delta**2))
         norm = float(np.sqrt(mass @ delta**2))
-        scale = min(1.0, radius / norm) if norm > 0 else 1.0
-        delta, norm = scale * delta, scale * norm
-        predicted = -(2.0 * scale * gd + scale**2 * (-gd - md))
+        predicted = -(2.0 * gd + cg.curvature - md)
         if predicted <= tol * state["f"]:  # the model sees nothing left to gain
             reason, steps = "energy", steps - 1
             break
         lam_step = system.dlam(delta)
+        gamma, dgamma = float(state["gamma"]), system.dgamma(delta)
         alpha, trial, tries = backtrack(
             lambda a: evaluate(state["rho"] + a * jnp.asarray(delta),
-                               jnp.asarray(system.lam + a * lam_step)), state["f"], 4, 0.25)
+                               jnp.asarray(system.lam + a * lam_step),
+                               _trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
         evaluations += tries
         if not trial["f"] < state["f"]:
             reason, steps = "line_search", steps - 1

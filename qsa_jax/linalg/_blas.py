@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import os
+import sys
 import threading
 
 _SYMBOLS = [
@@ -45,6 +46,12 @@ def set_blas_threads(n: int | None) -> None:
 
 
 def _scan() -> None:
+    # a new OpenBLAS arrives only with a new extension module: rescan only then (reading
+    # /proc/self/maps costs milliseconds, and this runs on every host callback)
+    modules = len(sys.modules)
+    if modules == _STATE.get("modules"):
+        return
+    _STATE["modules"] = modules
     try:
         with open("/proc/self/maps") as f:
             paths = {line.split(None, 5)[-1].strip() for line in f if "openblas" in line.lower()}

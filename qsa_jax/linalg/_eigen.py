@@ -175,23 +175,10 @@ def _host_ops(problem: _EigenProblem, qvalues, mass, shift, ekey: str | None = N
     if not np.all(mass > 0):
         raise ValueError("smallest_eigenpair: the mass vector must be positive")
     ekey = value_digest(qvalues) if ekey is None else ekey
-    memo = []
-
-    def entries():  # complex-form entries, built at most once (only on cache misses)
-        if not memo:
-            memo.append(pattern.complex_entries(qvalues))
-        return memo[0]
-
+    entries = _entries(pattern, qvalues)
     e = _host_matrix(pattern, entries, ekey)
     mvec = np.repeat(mass, 2)
-    tau = _tau(e.diag, mass, shift, np)
-    diag = tau * mvec
-    fkey = ekey + value_digest(diag)
-    assemble = (lambda: e.shifted(diag)) if backend.triangle == "lower" else None
-
-    def fresh():
-        return host_factor(backend, pattern, qvalues, diag=diag, key=fkey, entries=entries, assemble=assemble)
-
+    fresh, fkey = _shifted(pattern, backend, qvalues, e, entries, ekey, _tau(e.diag, mass, shift, np) * mvec)
     precond = _Precond(fresh)
     structure = _factor_structure(problem)
     precond.factor = CACHE.lookup(backend, structure, fkey)
@@ -206,6 +193,45 @@ def _host_ops(problem: _EigenProblem, qvalues, mass, shift, ekey: str | None = N
             COUNTERS.shift_fallbacks += 1
             return _host_ops(problem, qvalues, mass, np.nan, ekey)
     return _Ops(e.matvec, mvec, precond, 1.0 / mass.sum()), fkey
+
+
+def _entries(pattern, qvalues):
+    """The complex-form entries of E, built at most once and only when needed (cache misses)."""
+    memo = []
+
+    def entries():
+        if not memo:
+            memo.append(pattern.complex_entries(qvalues))
+        return memo[0]
+    return entries
+
+
+def _shifted(pattern, backend, qvalues, e, entries, ekey, diag):
+    """``(factor(), key)``: the cached factor of ``E + diag`` (complex form) and its key."""
+    fkey = ekey + value_digest(diag)
+    assemble = (lambda: e.shifted(diag)) if backend.triangle == "lower" else None
+    return (lambda: host_factor(backend, pattern, qvalues, diag=diag, key=fkey, entries=entries,
+                                assemble=assemble)), fkey
+
+
+def shifted_factor(pattern: QuaternionPattern, qvalues, mass, shift: float, backend=None):
+    """A callable returning the host factor of ``E + shift M`` that
+    ``smallest_eigenpair(..., shift=shift)`` factors for these values.
+
+    The same cached object when the eigensolver has just used that shift (so a caller
+    differentiating at the eigenpair reuses it), else factored now; the callable looks it up
+    again (or refactors, if the cache recycled it) at every call. Raises
+    :class:`FactorizationError` if the matrix is not positive definite.
+    """
+    backend = get_backend(backend)
+    qvalues, mass = np.asarray(qvalues, np.float64), np.asarray(mass, np.float64)
+    ekey = value_digest(qvalues)
+    entries = _entries(pattern, qvalues)
+    with LOCK, limited():
+        e = _host_matrix(pattern, entries, ekey)
+        fresh, _ = _shifted(pattern, backend, qvalues, e, entries, ekey, float(shift) * np.repeat(mass, 2))
+        fresh()
+    return fresh
 
 
 def _factor_structure(problem):
