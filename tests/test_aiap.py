@@ -9,10 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.sparse as sp
 
 from qsa_jax import Mesh, MeshError, dirac, geometry, quaternion as quat, spin_transform
-from qsa_jax import aiap
+from qsa_jax import aiap, linalg
+from qsa_jax._eigen_tangent import truncated_cg
+from qsa_jax._patterns import vertex_pattern
 from qsa_jax._newton import DampedNormalEquations
 from qsa_jax.aiap import (
     aiap_from_args,
@@ -488,15 +491,16 @@ def reduced(small):
     mesh, rho = small
     rho = aiap.normalize_rho(mesh, jnp.asarray(rho)) * 3.0
     V = mesh.n_vertices
+    m = geometry.vertex_areas(mesh)
 
     def u_of(r):  # log|λ(ρ′)|², each an independent cold eigensolve
-        return np.asarray(aiap._eigen_state(mesh, jnp.asarray(r), jnp.zeros((V, 4)))[3])
+        return np.asarray(aiap._eigen_state(mesh, jnp.asarray(r), m, jnp.zeros((V, 4)), np.nan)[3])
 
     u = u_of(rho)
     h = 1e-5
     eye = np.eye(V)
     dense_j = np.stack([(u_of(rho + h * e) - u_of(rho - h * e)) / (2 * h) for e in eye], 1)
-    values, lam, gamma, _, _ = aiap._eigen_state(mesh, rho, jnp.zeros((V, 4)))
+    values, lam, gamma, _, _ = aiap._eigen_state(mesh, rho, m, jnp.zeros((V, 4)), np.nan)
     return mesh, rho, u, dense_j, (values, lam, gamma), u_of
 
 
@@ -510,7 +514,7 @@ def test_newton_cg_jacobian_matches_finite_differences(reduced):
     JAX's own derivative of E(ρ′)λ."""
     mesh, rho, u, dense_j, (values, lam, gamma), _ = reduced
     m = np.asarray(geometry.vertex_areas(mesh))
-    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, 2.0, True)
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, m, None, 2.0, True)
     rng = np.random.default_rng(3)
     v, y = rng.standard_normal(mesh.n_vertices), rng.standard_normal(mesh.n_vertices)
     ref = _centred(m, dense_j @ v)
@@ -534,7 +538,7 @@ def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
         pu, pz = _centred(m, u_of(r)), _centred(m, r - target)
         return m @ pu**2 / m.sum() + c * m @ pz**2
 
-    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, c, True)
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, m, None, c, True)
     g = system.gradient(u, np.asarray(rho) - target)
     v = rng.standard_normal(mesh.n_vertices)
     h = 1e-5
@@ -544,9 +548,41 @@ def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
     mu = 1e-3
     H = (dense_j.T @ P.T @ np.diag(m) @ P @ dense_j / m.sum() + c * P.T @ np.diag(m) @ P
          + mu * c * np.diag(m))
-    step, _ = aiap.pcg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500)
+    cg = truncated_cg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500)
     ref = np.linalg.solve(H, -g)
-    np.testing.assert_allclose(step, ref, atol=1e-4 * np.abs(ref).max())
+    np.testing.assert_allclose(cg.x, ref, atol=1e-4 * np.abs(ref).max())
+    np.testing.assert_allclose(cg.curvature, ref @ H @ ref, rtol=1e-6)
+    # Steihaug–Toint: with a radius of half the step's M_V-norm, the point on the boundary whose
+    # model value is no worse than that of the scaled-down Newton step (the old truncation)
+    radius = 0.5 * np.sqrt(m @ ref**2)
+    short = truncated_cg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-12, 500,
+                         radius=radius, metric=m)
+    assert short.boundary and np.isclose(np.sqrt(m @ short.x**2), radius, rtol=1e-10)
+    model = lambda d: g @ d + 0.5 * d @ H @ d  # noqa: E731
+    np.testing.assert_allclose(short.curvature, short.x @ H @ short.x, rtol=1e-6)
+    assert model(short.x) <= model(0.5 * ref) + 1e-12 * abs(model(ref))
+
+
+def test_newton_cg_reuses_the_trial_factor(reduced):
+    """The trial eigensolve's factor of E − σM_V (σ below γ by 10⁻³γ) serves the Jacobian: the
+    same factor object (no new factorisation), and J v within the documented relative error
+    (γ − σ)/(γ₂ − σ) of the exact one, against the dense generalized eigenproblem's γ₂."""
+    mesh, rho, u, dense_j, (values, lam, gamma), _ = reduced
+    m = geometry.vertex_areas(mesh)
+    shift = -(float(gamma) * (1 - 1e-3))
+    _, lam_s, gamma_s, _, _ = aiap._eigen_state(mesh, rho, m, lam, shift)
+    np.testing.assert_allclose(float(gamma_s), float(gamma), rtol=1e-9)
+    linalg.reset_counters()
+    system = aiap._GaussNewtonSystem(mesh, rho, lam_s, gamma_s, values, m, shift, 2.0, True)
+    assert linalg.counters()["factorizations"] == 0
+    pattern = vertex_pattern(mesh.topology)
+    ev = scipy.linalg.eigh(pattern.real_form(np.asarray(values)).toarray(),
+                           np.diag(np.repeat(np.asarray(m), 4)), eigvals_only=True)
+    bound = (float(gamma) - (-shift)) / (ev[4] - (-shift))
+    v = np.random.default_rng(5).standard_normal(mesh.n_vertices)
+    exact = aiap._GaussNewtonSystem(mesh, rho, lam_s, gamma_s, values, m, None, 2.0, True)
+    err = np.linalg.norm(_centred(np.asarray(m), system.jv(v) - exact.jv(v)))
+    assert err <= 2 * bound * np.linalg.norm(_centred(np.asarray(m), exact.jv(v)))
 
 
 def test_newton_cg_reaches_the_lbfgs_objective_in_few_steps(bumpy):
