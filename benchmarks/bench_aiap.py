@@ -10,7 +10,8 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    true pose (fit.shape_distance). Each solver is run once before timing (compilation); its
    time is the wall time of the whole call (results and metrics included), with the
    factorisations and solved columns it did (qsa_jax.linalg.counters: a load-independent
-   measure of the work). The plain spin is the median of 3 solves (compiled, each with a new
+   measure of the work); the default solver's time is the median of 3 runs. The plain spin is
+   the median of 3 solves (compiled, each with a new
    ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call).
 2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
    against one solve of the default solver.
@@ -48,6 +49,7 @@ from qsa_jax.geometry import vertex_areas
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
+REPEATS = 3  # runs of the default solver and of the plain spin whose median is reported
 
 
 def unit_radius(mesh: Mesh) -> Mesh:
@@ -66,7 +68,7 @@ def counted(fn):
     return out, seconds, c["factorizations"], c["solve_columns"]
 
 
-def plain_seconds(mesh, rho, repeats=3):
+def plain_seconds(mesh, rho, repeats=REPEATS):
     """The unit: one plain spin transformation (compiled, a new ρ, no warm start from an
     earlier call), median of ``repeats``; with its factorisations and solved columns."""
     jax.block_until_ready(spin_transform(mesh, rho, warm_start=False).vertices)  # compile
@@ -100,8 +102,14 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
     for solver in ("newton_cg", "lbfgs", "newton"):
         aiap_spin_transform(source, rho, weight=weight, solver=solver, max_steps=1)  # compile
         cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
-        res, wall, factorizations, columns = counted(
-            lambda: aiap_spin_transform(source, rho, weight=weight, solver=solver, **cap))
+        # the default solver: median wall time of REPEATS runs, as the plain spin's unit (the
+        # machine's speed drifts within a run), each with ρ scaled by 1 + 1e-9 k so that no
+        # eigensolve is answered from the cache of the run before; the slow old solvers once
+        runs = [counted(lambda k=k: aiap_spin_transform(
+                    source, np.asarray(rho) * (1 + 1e-9 * k), weight=weight, solver=solver, **cap))
+                for k in range(REPEATS if solver == "newton_cg" else 1)]
+        res, _, factorizations, columns = runs[0]
+        wall = float(np.median([r[1] for r in runs]))
         rows.append(row(solver, source, res.vertices, target, t_plain, steps=res.steps,
                         evaluations=res.evaluations, seconds=wall, solver_seconds=res.seconds,
                         reason=res.reason, objective=res.objective,
