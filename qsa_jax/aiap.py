@@ -486,7 +486,7 @@ def _relative(mesh, z, ref, mean_free):
 _FORMULATIONS = ("potential", "sphere")
 _SOLVERS = {"potential": ("newton_cg", "lbfgs", "newton"), "sphere": ("lbfgs",)}
 # relative residual of the inner CG of "newton_cg" (an inexact Gauss–Newton step)
-_CG_TOL = 0.05
+_CG_TOL = 0.03
 # eigensolver tolerance of "newton_cg"'s trials (relative residual, as spin_transform's tol;
 # 1e-10 took 11 % more solves on the wolf for the same optimum to 7 digits)
 _EIGEN_TOL = 1e-8
