@@ -13,6 +13,9 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    measure of the work); the default solver's time is the median of 3 runs. The plain spin is
    the median of 3 solves (compiled, each with a new
    ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call).
+   Seconds on this shared machine drift by up to 2× within minutes, so every row also gives
+   ``LA×``: its factorisations and solves priced by a factorisation and a back-substitution
+   of the same mesh's E timed in the same run (medians of 7), over the plain spin's.
 2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
    against one solve of the default solver.
 3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2, and
@@ -44,7 +47,10 @@ import qsa_jax
 from qsa_jax import Mesh, linalg, load_mesh, spin_transform
 from qsa_jax.aiap import aiap_path, aiap_spin_transform, aiap_tradeoff, isometric_distortion
 from qsa_jax.fit import half_density_potential, shape_distance
+from qsa_jax._patterns import vertex_pattern
+from qsa_jax.dirac import spin_matrix_blocks
 from qsa_jax.geometry import vertex_areas
+from qsa_jax.linalg._eigen import shifted_factor
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -77,7 +83,34 @@ def plain_seconds(mesh, rho, repeats=REPEATS):
         for k in range(repeats)]
     out = runs[0][0]
     plain_seconds.linalg = {"factorizations": runs[0][2], "solve_columns": runs[0][3]}
+    plain_seconds.unit = unit_costs(mesh, rho)
     return out, float(np.median([r[1] for r in runs]))
+
+
+def unit_costs(mesh, rho, repeats=7):
+    """Seconds of one numeric factorisation of ``E(ρ) + τM_V`` (a new τ each time, so never a
+    cache hit) and of one back-substitution with it, medians of ``repeats``: the prices that
+    turn a run's counts into a load-robust "linear algebra × plain spin"."""
+    values = np.asarray(spin_matrix_blocks(mesh, jax.numpy.asarray(rho)))
+    pattern, mass = vertex_pattern(mesh.topology), np.asarray(vertex_areas(mesh))
+    b = np.random.default_rng(0).standard_normal(2 * mesh.n_vertices) * (1 + 1j)
+    factor, solve = [], []
+    for k in range(repeats):
+        t = time.perf_counter()
+        get = shifted_factor(pattern, values, mass, 1e-9 * (k + 1))
+        factor.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        get().solve(b)
+        solve.append(time.perf_counter() - t)
+    return {"factorization_seconds": float(np.median(factor)),
+            "solve_seconds": float(np.median(solve))}
+
+
+def work_ratio(factorizations, columns):
+    """The run's linear algebra priced by :func:`unit_costs`, over the plain spin's."""
+    u, p = plain_seconds.unit, plain_seconds.linalg
+    cost = lambda f, c: f * u["factorization_seconds"] + c * u["solve_seconds"]  # noqa: E731
+    return cost(factorizations, columns) / cost(p["factorizations"], p["solve_columns"])
 
 
 def distance(x, target):
@@ -92,6 +125,9 @@ def row(name, source, x, target, t_plain, **extra):
                rms_to_pose=distance(x, target))
     if "seconds" in extra:
         extra["times_plain_spin"] = extra["seconds"] / t_plain
+    if "factorizations" in extra:
+        extra["linear_algebra_times_plain_spin"] = work_ratio(extra["factorizations"],
+                                                              extra["solve_columns"])
     out.update(extra)
     return out
 
@@ -120,11 +156,12 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
 
 def show(title, rows):
     print(f"\n{title}")
-    print(f"{'solver':22s} {'steps':>5s} {'s':>7s} {'×plain':>7s} {'edge':>7s} {'area':>7s} "
+    print(f"{'solver':22s} {'steps':>5s} {'s':>7s} {'×plain':>7s} {'LA×':>6s} {'edge':>7s} {'area':>7s} "
           f"{'rms→pose':>8s} {'objective':>10s} {'factor.':>7s} {'solves':>6s}")
     for r in rows:
         print(f"{r['solver']:22s} {r.get('steps', ''):>5} {r.get('seconds', float('nan')):7.2f} "
-              f"{r.get('times_plain_spin', float('nan')):7.1f} {r['edge_mean']:7.4f} "
+              f"{r.get('times_plain_spin', float('nan')):7.1f} "
+              f"{r.get('linear_algebra_times_plain_spin', float('nan')):6.1f} {r['edge_mean']:7.4f} "
               f"{r['area_mean']:7.4f} {r['rms_to_pose']:8.4f} "
               f"{r.get('objective', float('nan')):10.3e} {r.get('factorizations', ''):>7} "
               f"{r.get('solve_columns', ''):>6}")
@@ -188,19 +225,24 @@ def solver_section(report, wolf, rho, plain, t_plain):
                               "rows": rows}
     show(f"wolf0 → wolf1 (V={wolf[0].n_vertices}), plain spin {t_plain:.3f}s", rows)
     save(report)
-    return {r["solver"]: r for r in rows}["newton_cg"]["seconds"]  # the default solver
+    return {r["solver"]: r for r in rows}["newton_cg"]  # the default solver
 
 
 def tradeoff_section(report, wolf, rho, one, t_plain):
     weights = [3.0, 5.0, 10.0, 20.0, 30.0]
     curve, total, factorizations, columns = counted(
         lambda: aiap_tradeoff(wolf[0], rho, weights, target=wolf[1]))
+    la = (work_ratio(factorizations, columns)
+          / work_ratio(one["factorizations"], one["solve_columns"]))
+    one = one["seconds"]
     report["tradeoff"] = {**curve.to_dict(), "total_seconds": total,
                           "factorizations": factorizations, "solve_columns": columns,
                           "one_solve_seconds": one, "times_one_solve": total / one,
+                          "linear_algebra_times_one_solve": la,
                           "times_plain_spin": total / t_plain}
     print(f"\ntrade-off over w = {weights} (default solver, warm-started): {total:.1f}s = "
-          f"{total / one:.2f}× one solve ({one:.1f}s); steps {curve.steps.tolist()}; edge "
+          f"{total / one:.2f}× one solve ({one:.1f}s; linear algebra {la:.2f}×); steps "
+          f"{curve.steps.tolist()}; edge "
           f"{np.round(curve.edge_distortion, 4).tolist()}; rms→pose "
           f"{np.round(curve.target_distance, 4).tolist()}")
 
