@@ -666,8 +666,8 @@ def test_tangent_maps_tolerate_zero_filled_placeholders():
     op = _SolveOp(_SolveProblem(pattern, la.get_backend(), "real"))
     t = jnp.ones((25, 1))
     assert not np.any(jax.jit(lambda v, t: apply_symmetric(op, (v,), t))(jnp.zeros(pattern.nnz), t))
-    problem = _EigenProblem(pq, la.get_backend(), 1e-10, 200, 1, "lanczos", None, "raise", False, 1e-10, 500)
-    res = (jnp.zeros_like(qv), jnp.zeros(20), jnp.zeros((20, 4)), jnp.zeros(()))
+    problem = _EigenProblem(pq, la.get_backend(), 1e-10, 200, 1, "lanczos", "raise", False, 1e-10, 500)
+    res = (jnp.zeros_like(qv), jnp.zeros(20), jnp.asarray(jnp.nan), jnp.zeros((20, 4)), jnp.zeros(()))
     assert not np.any(jax.jit(lambda r, t: apply_symmetric(_PseudoInverse(problem), r, t))(res, jnp.ones((20, 4))))
     with pytest.raises(la.FactorizationError):  # the primal still raises
         la.solve(pattern, jnp.zeros(pattern.nnz), np.ones(25))

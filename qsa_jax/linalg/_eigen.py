@@ -347,7 +347,8 @@ def _warm_start(problem, ops, qvalues, last):
 def _host_forward(problem, qvalues, mass, x0, shift):
     with LOCK, limited():
         ekey = value_digest(qvalues)
-        rkey = (problem, ekey, value_digest(mass), value_digest(x0) if problem.use_x0 else None, float(shift))
+        rkey = (problem, ekey, value_digest(mass), value_digest(x0) if problem.use_x0 else None,
+                float(shift) if np.isfinite(shift) else None)  # NaN != NaN: never a key
         hit = EIGEN.result(rkey)
         if hit is not None:  # identical call: the same answer without iterating
             COUNTERS.eigen_cache_hits += 1
