@@ -14,13 +14,16 @@ was given more time.
 ``--unreachable``: targets that no spin transformation reaches, fitted to a stationary point
 (unit radius): spot → a Crane-convention target (``generalized=False, normalize="none"``, fitted
 with the default options), spot + Gaussian noise (1e-3 and 1e-2 of the radius), wolf0 → wolf1
-(another pose) and blub → a model-mismatch target. Per case: the library's default path (joint
-Newton, then the all-at-once sparse Gauss–Newton), Levenberg–Marquardt after Newton, and optax
-Adam with a time budget, all from the same start, in the same run; distance, gradient ratio
-(``‖∇_ρ f‖`` end / start), stationarity (ratio ≤ 1e-4), steps and seconds.
+(another pose) and blub → a model-mismatch target. Per case, after a warm-up that compiles the
+shared pieces on that mesh: the library's default path (joint Newton, then the reduced
+Gauss–Newton ``newton_cg``), ``newton_cg`` without Newton, the all-at-once sparse Gauss–Newton
+after Newton, Levenberg–Marquardt after Newton (``--solvers`` picks rows) and optax Adam with a
+time budget, all from the same start, in the same run; distance, gradient ratio (``‖∇_ρ f‖``
+end / start), stationarity (ratio ≤ 1e-4), steps, seconds and their ratio to the first row.
 
 Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
        python benchmarks/bench_fit.py --unreachable [--cases spot_crane ...] [--budget 120]
+                                      [--solvers newton_cg sparse_gauss_newton ...]
 Writes benchmarks/results/bench_fit.json (bench_fit_unreachable.json).
 """
 
@@ -166,30 +169,52 @@ def adam_stationary(source, target, budget_s, lr=0.02):
                 stationary=best[2] / g0 <= 1e-4)
 
 
-def run_unreachable(cases, budget, max_steps):
+UNREACHABLE_ROWS = {
+    "newton_cg": ("library (newton+newton_cg)", dict(solver="newton_cg")),
+    "newton_cg_alone": ("newton_cg alone (newton=False)", dict(solver="newton_cg", newton=False)),
+    "sparse_gauss_newton": ("newton+sparse_gauss_newton", dict(solver="sparse_gauss_newton")),
+    "levenberg_marquardt": ("newton+levenberg_marquardt", dict(solver="levenberg_marquardt")),
+}
+
+
+def warm_up(source, target):
+    """Compile what every solver shares (spin transform, its gradient, Newton's Jacobians, the
+    reduced solver's products) on this mesh, so that the rows time the solvers, not jit."""
+    start = time.perf_counter()
+    qsa.fit_curvature_potential(source, target, solver="newton_cg", newton=False, max_steps=1)
+    _joint_newton(source, target, np.zeros(source.n_vertices), max_steps=1)
+    return time.perf_counter() - start
+
+
+def run_unreachable(cases, budget, max_steps, solvers):
     results = {**machine(), "budget_s": budget, "cases": {}}
     print(f"machine {machine()}")
     for name in cases:
         source, target, clean = unreachable_case(name)
         print(f"\n{name}: V={source.n_vertices}" + (f", clean-to-noisy distance {clean:.3e}"
                                                     if clean else ""), flush=True)
+        compile_s = warm_up(source, target)
+        print(f"warm-up (compilation, one reduced step, one Newton step): {compile_s:.1f} s")
         rows = []
-        for label, options in (("library (newton+sparse_gauss_newton)", {}),
-                               ("newton+levenberg_marquardt", dict(solver="levenberg_marquardt"))):
+        for key in solvers:
+            label, options = UNREACHABLE_ROWS[key]
             start = time.perf_counter()
             fit = qsa.fit_curvature_potential(source, target, max_steps=max_steps, **options)
             rows.append(dict(solver=label, steps=fit.steps, seconds=time.perf_counter() - start,
                              distance=fit.distance, gradient_ratio=fit.gradient_ratio,
-                             stationary=fit.stationary))
-        rows.append(adam_stationary(source, target, budget))
+                             stationary=fit.stationary, load=os.getloadavg()[0]))
+            print(f"  {label}: {rows[-1]['seconds']:.1f} s", flush=True)
+        if budget > 0:
+            rows.append(adam_stationary(source, target, budget))
         load = os.getloadavg()[0]
-        print(f"{'solver':38s} {'steps':>5s} {'seconds':>8s} {'distance':>10s} {'grad ratio':>10s} "
-              f"stationary  (load {load:.1f})")
+        base = rows[0]["seconds"]
+        print(f"{'solver':38s} {'steps':>5s} {'seconds':>8s} {'/first':>7s} {'distance':>10s} "
+              f"{'grad ratio':>10s} stationary  (load {load:.1f})")
         for r in rows:
-            print(f"{r['solver']:38s} {r['steps']:5d} {r['seconds']:8.1f} {r['distance']:10.3e} "
-                  f"{r['gradient_ratio']:10.2e} {r['stationary']}", flush=True)
+            print(f"{r['solver']:38s} {r['steps']:5d} {r['seconds']:8.1f} {r['seconds'] / base:7.2f} "
+                  f"{r['distance']:10.3e} {r['gradient_ratio']:10.2e} {r['stationary']}", flush=True)
         results["cases"][name] = dict(V=source.n_vertices, clean_distance=clean, load=load,
-                                      rows=rows)
+                                      compile_s=compile_s, rows=rows)
         print(f"wrote {write_results('bench_fit_unreachable.json', results)}")
 
 
@@ -200,13 +225,15 @@ def main():
                                                    "spot_noise_1e-2", "wolf", "blub"])
     p.add_argument("--budget", type=float, default=120.0, help="Adam's seconds per case")
     p.add_argument("--max-steps", type=int, default=50, help="step limit of the library and LM")
+    p.add_argument("--solvers", nargs="*", default=list(UNREACHABLE_ROWS),
+                   choices=list(UNREACHABLE_ROWS), help="rows of --unreachable (Adam: --budget)")
     p.add_argument("--quick", action="store_true", help="wolf0 only, fewer steps")
     p.add_argument("--tol", type=float, default=1e-6)
     p.add_argument("--meshes", nargs="*", default=["tosca_wolf0.off", "crane_blub.obj"])
     p.add_argument("--adam-budget", type=float, default=120.0, help="seconds for the baseline")
     args = p.parse_args()
     if args.unreachable:
-        return run_unreachable(args.cases, args.budget, args.max_steps)
+        return run_unreachable(args.cases, args.budget, args.max_steps, args.solvers)
     meshes = args.meshes[:1] if args.quick else args.meshes
     scale = 0.5 if args.quick else 1.0
     results = {**machine(), "tol": args.tol, "meshes": {}}

@@ -68,7 +68,7 @@ __all__ = [
     "half_density_potential",
 ]
 
-_SOLVERS = ("sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton")
+_SOLVERS = ("newton_cg", "sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton")
 #: the gradient ratio at or below which a fit counts as stationary
 STATIONARY_RATIO = 1e-4
 
@@ -379,10 +379,15 @@ def fit_curvature_potential(
         if float(jnp.sum(residual(jnp.asarray(outcome.rho), None)**2)) < float(
                 jnp.sum(residual(rho0, None)**2)):
             rho0 = jnp.asarray(outcome.rho)
-    if solver == "sparse_gauss_newton":
-        out = _sparse_gauss_newton(source, rho0, pairs, regularizer=regularizer,
-                                   gradient_tol=gradient_tol, g0=g0, max_steps=int(max_steps),
-                                   on_step=lambda rho, f, ratio: record(f), **spin_options)
+    if solver in ("newton_cg", "sparse_gauss_newton"):
+        if solver == "newton_cg":
+            from ._fit_newton_cg import reduced_gauss_newton as run
+            extra = dict(cg_max_steps=int(cg_max_steps))
+        else:
+            run, extra = _sparse_gauss_newton, {}
+        out = run(source, rho0, pairs, regularizer=regularizer, gradient_tol=gradient_tol, g0=g0,
+                  max_steps=int(max_steps), on_step=lambda rho, f, ratio: record(f), **extra,
+                  **spin_options)
         return _fit_result(source, out.rho, residual, y, weights, steps + out.steps,
                            out.reason == "stationary", history, name, newton_residuals,
                            spin_options, objective, g0, gradient=out.gradient)

@@ -1,0 +1,164 @@
+"""The fit's reduced Gauss–Newton solver in ρ alone (``solver="newton_cg"``)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+from qsa_jax import Mesh, geometry, spin_transform
+from qsa_jax._fit_newton_cg import ReducedGaussNewton, _options
+from qsa_jax.fit import (
+    _Pairs,
+    _pairs_residual,
+    _regularizer_rows,
+    _TrueObjective,
+    fit_curvature_potential,
+    half_density_potential,
+)
+from qsa_jax.geometry import shape_distance
+
+
+def _smooth_rho(mesh: Mesh, amplitude=2.0):
+    x, y, z = np.asarray(mesh.vertices).T
+    return amplitude * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z)
+
+
+@pytest.fixture(scope="module")
+def ico():
+    s = trimesh.creation.icosphere(2)
+    return Mesh(s.vertices, s.faces)
+
+
+@pytest.fixture(scope="module")
+def crane_target(ico):
+    """A Crane-convention target (E λ = γ λ, ρ as given): no ρ reaches it with the defaults."""
+    rho = _smooth_rho(ico, 2.0)
+    return np.asarray(spin_transform(ico, rho, generalized=False, normalize="none").vertices)
+
+
+def _pairs(source, target):
+    w = geometry.vertex_areas(Mesh(target, source.topology))
+    return _Pairs(jnp.arange(source.n_vertices), jnp.asarray(target), w / jnp.sum(w),
+                  geometry.rms_radius(jnp.asarray(target), w))
+
+
+OPTIONS = [dict(), dict(rho_on="face", generalized=False, normalize="none"),
+           dict(generalized=False, normalize="project")]
+
+
+@pytest.mark.parametrize("spin_options", OPTIONS, ids=["default", "face-crane", "project"])
+def test_reduced_jacobian_matches_finite_differences_and_dense_autodiff(ico, crane_target,
+                                                                       spin_options):
+    """J v against central differences of the aligned residual through exact spin transforms,
+    Jᵀ y against a dense jacfwd of it (the eigensolver's own implicit derivative), Jᵀ r
+    against the true objective's autodiff gradient, with the regulariser rows G."""
+    source, target = ico, crane_target
+    pairs = _pairs(source, target)
+    rho_on = spin_options.get("rho_on", "vertex")
+    rho = np.asarray(half_density_potential(source, Mesh(target, source.topology)))
+    if rho_on == "face":
+        rho = rho[np.asarray(source.faces)].mean(1)
+    res = spin_transform(source, rho, warm_start=False, **spin_options)
+    state = dict(rho=res.rho, lam=res.lam, gamma=res.eigenvalue)
+    G = _regularizer_rows(source, 0.1 * np.ones(len(source.topology.edges)),
+                          0.05 * np.ones(source.n_vertices)) if rho_on == "vertex" else None
+    system = ReducedGaussNewton(source, state, pairs, G, _options(spin_options))
+
+    def residual(r):
+        x = spin_transform(source, r, warm_start=False, **spin_options).vertices
+        return _pairs_residual(x, pairs)[0]
+
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal(len(rho))
+    h = 1e-5
+    fd = (np.asarray(residual(jnp.asarray(res.rho + h * v)))
+          - np.asarray(residual(jnp.asarray(res.rho - h * v)))) / (2 * h)
+    jv = system.jv(v)
+    np.testing.assert_allclose(jv, fd, atol=1e-5 * np.abs(fd).max())
+    dense = np.asarray(jax.jacfwd(residual)(jnp.asarray(res.rho))).reshape(-1, len(rho))
+    y = rng.standard_normal(jv.shape)
+    ref = dense.T @ y.ravel()
+    np.testing.assert_allclose(system.jtv(y), ref, atol=1e-5 * np.abs(ref).max())
+    np.testing.assert_allclose(float(np.vdot(y, jv)), float(v @ system.jtv(y)), rtol=1e-9)
+    # the gradient of f = ½‖r‖² + ½‖Gρ‖² as JᵀGN pieces, against autodiff of the true objective
+    r = np.asarray(residual(jnp.asarray(res.rho)))
+    grad = np.asarray(_TrueObjective(source, pairs, G, spin_options).value_and_gradient(res.rho)[1])
+    gn = system.jtv(r) + (0 if G is None else G.T @ (G @ np.asarray(res.rho)))
+    np.testing.assert_allclose(gn, grad, atol=1e-5 * np.abs(grad).max())
+    # the damped Gauss–Newton product against the dense matrix
+    dense_h = dense.T @ dense + (0 if G is None else (G.T @ G).toarray())
+    np.testing.assert_allclose(system.hessian(v, 0.0), dense_h @ v,
+                               atol=1e-5 * np.abs(dense_h @ v).max())
+
+
+def _fd_gradient(source, target, rho, **spin_options):
+    """‖∇f‖ by central differences of the aligned distance, one exact spin transform each."""
+    w = geometry.vertex_areas(Mesh(target, source.topology))
+
+    def f(r):
+        x = spin_transform(source, r, warm_start=False, **spin_options).vertices
+        return 0.5 * float(shape_distance(x, target, w)) ** 2
+
+    h, grad = 1e-5, np.empty(len(rho))
+    for i in range(len(rho)):
+        e = np.zeros(len(rho))
+        e[i] = h
+        grad[i] = (f(rho + e) - f(rho - e)) / (2 * h)
+    return np.linalg.norm(grad)
+
+
+def test_unreachable_target_stationary_and_not_worse_than_sparse_gauss_newton(ico, crane_target):
+    """Default options on the Crane target: Newton stalls, newton_cg stops stationary (the
+    ratio checked by finite differences of the true objective), at a distance not above the
+    all-at-once sparse Gauss–Newton's, every accepted step a decrease."""
+    source, target = ico, crane_target
+    rho0 = np.asarray(half_density_potential(source, Mesh(target, source.topology)))
+    fit = fit_curvature_potential(source, target, solver="newton_cg")
+    sgn = fit_curvature_potential(source, target, solver="sparse_gauss_newton")
+    print(f"newton_cg {fit.distance:.6e} ratio {fit.gradient_ratio:.1e} {fit.steps} steps; "
+          f"sparse_gauss_newton {sgn.distance:.6e} ratio {sgn.gradient_ratio:.1e} {sgn.steps}")
+    assert fit.solver == "newton+newton_cg"
+    assert fit.stationary and fit.converged and fit.gradient_ratio <= 1e-4
+    assert fit.distance <= sgn.distance * (1 + 1e-6)
+    ratio = _fd_gradient(source, target, fit.rho) / _fd_gradient(source, target, rho0)
+    assert ratio <= 1e-4
+    losses = [loss for _, _, loss in fit.history]
+    assert losses[-1] == min(losses)
+
+
+@pytest.mark.parametrize("sigma", [1e-3, 1e-2])
+def test_noisy_target_ends_at_or_below_the_clean_distance(ico, sigma):
+    """The clean shape is feasible: the fit of a noisy copy ends at or below its distance."""
+    clean = np.asarray(spin_transform(ico, _smooth_rho(ico, 1.0)).vertices)
+    radius = np.sqrt(np.mean(np.sum((clean - clean.mean(0)) ** 2, 1)))
+    noisy = clean + np.random.default_rng(1).standard_normal(clean.shape) * sigma * radius
+    fit = fit_curvature_potential(ico, noisy, solver="newton_cg")
+    clean_to_noisy = float(shape_distance(clean, noisy, geometry.vertex_areas(
+        Mesh(noisy, ico.topology))))
+    print(f"noise {sigma:.0e}: {fit.solver} {fit.distance:.4e} (clean {clean_to_noisy:.4e}), "
+          f"ratio {fit.gradient_ratio:.1e}, {fit.steps} steps")
+    assert fit.stationary
+    assert fit.distance <= clean_to_noisy
+
+
+@pytest.mark.parametrize("spin_options", OPTIONS[1:], ids=["face-crane", "project"])
+def test_other_spin_options_and_regulariser_reach_a_stationary_point(ico, crane_target,
+                                                                      spin_options):
+    """ρ per face with Crane's eigenproblem, and the "project" normalisation with a smoothness
+    regulariser, on a target they do not reach: stationary, below the start's distance."""
+    extra = dict(smoothness=1e-4) if "rho_on" not in spin_options else {}
+    target = crane_target * np.array([1.0, 1.1, 0.9])  # no spin option reaches it
+    fit = fit_curvature_potential(ico, target, solver="newton_cg", **extra, **spin_options)
+    rho_on = spin_options.get("rho_on", "vertex")
+    rho0 = np.asarray(half_density_potential(ico, Mesh(target, ico.topology)))
+    if rho_on == "face":
+        rho0 = rho0[np.asarray(ico.faces)].mean(1)
+    start = float(shape_distance(spin_transform(ico, rho0, **spin_options).vertices, target,
+                                 geometry.vertex_areas(Mesh(target, ico.topology))))
+    print(f"{spin_options}: {fit.solver} {start:.3e} → {fit.distance:.3e}, ratio "
+          f"{fit.gradient_ratio:.1e} in {fit.steps} steps")
+    assert fit.stationary and fit.gradient_ratio <= 1e-4
+    assert fit.distance < start
