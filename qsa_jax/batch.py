@@ -86,7 +86,7 @@ JOBS: dict[str, dict] = {
     "spectrum": {"k": 20, "dirac_k": 8, "n_times": 16, "n_energies": 16},
     "spin": {"rho_on": "vertex", "normalize": "mean", "placement": "area", "tol": 1e-10,
              "max_steps": 200},
-    "fit": {"solver": "sparse_gauss_newton", "max_steps": 30, "smoothness": 0.0},
+    "fit": {"solver": "newton_cg", "max_steps": 30, "smoothness": 0.0},
     "aiap": {"weight": None, "formulation": "potential", "solver": None, "max_steps": None},
     "encode": {},
 }

@@ -528,10 +528,11 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", required=True, help="ρ file, one value per vertex (.txt or .npy)")
     c.add_argument("--out-mesh", help="also write the fitted mesh")
     c.add_argument("--png", help="also render the fitted mesh coloured by ρ")
-    c.add_argument("--solver", default="sparse_gauss_newton",
-                   choices=("sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs"),
-                   help="solver after a Newton stall (default: sparse Gauss-Newton on the "
-                        "aligned distance, to a stationary point)")
+    c.add_argument("--solver", default="newton_cg",
+                   choices=("newton_cg", "sparse_gauss_newton", "levenberg_marquardt",
+                            "gauss_newton", "bfgs"),
+                   help="solver after a Newton stall (default: reduced Gauss-Newton in rho on "
+                        "the aligned distance, to a stationary point)")
     c.add_argument("--max-steps", type=_number(int, 1), default=30,
                    help="iteration limit of Newton and of the solver (>= 1)")
     c.add_argument("--smoothness", type=_number(float, 0), default=0.0,

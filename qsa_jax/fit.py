@@ -12,11 +12,15 @@ Solvers:
   the local equations ``C y = b(λ)`` (Poisson, Eq. 4.8, with the target in it) and
   ``E(ρ) λ = γ M_V λ`` (Eq. 4.4), a sparse Jacobian from coloured JVPs, one sparse Cholesky
   solve per step. Host-side code: it factors a sparse matrix, which optimistix descents cannot.
-* ``solver="sparse_gauss_newton"`` (default after a Newton stall, i.e. for targets no spin
-  transformation reaches): Gauss–Newton on the aligned distance itself, all at once in ρ, λ, γ
+* ``solver="newton_cg"`` (default after a Newton stall, i.e. for targets no spin
+  transformation reaches): Levenberg–Marquardt on the aligned distance in ρ alone, each step a
+  matrix-free CG, ``J v`` by implicit differentiation of the eigenvector (one factorisation per
+  step) and JAX JVPs of the Poisson integration (:mod:`qsa_jax._fit_newton_cg`); every trial an
+  exact spin transformation accepted by the true objective; it stops where ``‖∇_ρ f‖`` has
+  fallen to ``gradient_tol`` of its start.
+* ``solver="sparse_gauss_newton"``: Gauss–Newton on the aligned distance, all at once in ρ, λ, γ
   and the positions (the Poisson and eigen equations as heavily weighted local rows), one
-  sparse Cholesky solve per step, every trial an exact spin transformation accepted by the true
-  objective; it stops where ``‖∇_ρ f‖`` has fallen to ``gradient_tol`` of its start
+  sparse Cholesky solve per step, exact trials, the same stopping rule
   (:func:`_sparse_gauss_newton`).
 * ``"levenberg_marquardt"``, ``"gauss_newton"`` and ``"bfgs"``: optimistix, matrix-free
   (:mod:`qsa_jax._descent`).
@@ -196,7 +200,7 @@ def fit_curvature_potential(
     *,
     loss: str = "vertices",
     init=None,
-    solver: str = "sparse_gauss_newton",
+    solver: str = "newton_cg",
     smoothness: float = 0.0,
     size: float = 0.0,
     tol: float = 1e-10,
@@ -228,23 +232,27 @@ def fit_curvature_potential(
     init : {"half_density", "zero"}, (V,) array or None
         Start from Eq. (3.6), ρ = (H̃|df̃| − H|df|)/|df| (:func:`half_density_potential`), or 0.
         None: "half_density" for ``loss="vertices"``, "zero" for the others.
-    solver : {"sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton"}
+    solver : {"newton_cg", "sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton"}
         The solver that continues where the joint Newton method stalls (the target is not
         reachable: noise, another model, another pose), or ``"newton"``: Newton alone (its best
-        iterate is returned, ``converged`` False if it stalled). ``"sparse_gauss_newton"``
-        (default): Gauss–Newton on the aligned distance itself, all at once in ρ, λ, γ and the
-        positions with one sparse factorisation per step, every iterate an exact spin
-        transformation (:func:`_sparse_gauss_newton`); it stops at a stationary point
-        (``gradient_tol``). The others are optimistix's, matrix-free.
+        iterate is returned, ``converged`` False if it stalled). ``"newton_cg"`` (default):
+        Gauss–Newton on the aligned distance in ρ alone, matrix-free CG, the eigenvector's
+        derivative by implicit differentiation with one factorisation per step
+        (:mod:`qsa_jax._fit_newton_cg`). ``"sparse_gauss_newton"``: Gauss–Newton all at once
+        in ρ, λ, γ and the positions with one sparse factorisation per step
+        (:func:`_sparse_gauss_newton`). Both keep every iterate an exact spin transformation
+        and stop at a stationary point (``gradient_tol``). The others are optimistix's,
+        matrix-free.
     smoothness, size : float
         Optional regularisers added to the residual: ``smoothness · Σ_edges w_ij (ρ_i − ρ_j)²``
         (cotangent Dirichlet energy) and ``size · ‖ρ‖²_{M_V}`` (both relative to the area).
     tol, atol, max_steps : optimistix termination (relative and absolute tolerance, step limit);
         ``max_steps`` is also the step limit of ``"sparse_gauss_newton"``.
     gradient_tol : float
-        ``"sparse_gauss_newton"`` stops when ``‖∇_ρ f‖`` falls to ``gradient_tol`` times its
+        ``"newton_cg"`` and ``"sparse_gauss_newton"`` stop when ``‖∇_ρ f‖`` falls to ``gradient_tol`` times its
         value at the initial ρ (``gradient_ratio``).
-    cg_max_steps : CG iterations per (damped) Gauss–Newton step (truncated CG, :class:`TruncatedCG`).
+    cg_max_steps : CG iterations per (damped) Gauss–Newton step (truncated CG: :class:`TruncatedCG`,
+        and the CG of ``"newton_cg"``).
     initial_damping : float
         Levenberg–Marquardt's first damping, relative to ``‖J‖²`` at the initial point.
     precondition : {"area", "laplacian", None}

@@ -232,7 +232,7 @@ def test_fit_reports_an_honest_loss_on_noisy_targets(bumpy):
     radius = np.sqrt(np.mean(np.sum((clean - clean.mean(0)) ** 2, 1)))
     for sigma in (1e-3, 1e-2):
         noisy = clean + np.random.default_rng(1).standard_normal(clean.shape) * sigma * radius
-        fit = fit_curvature_potential(bumpy, noisy, max_steps=12)
+        fit = fit_curvature_potential(bumpy, noisy, max_steps=12, solver="sparse_gauss_newton")
         # Newton on the spin equations stalls (no ρ reaches a noisy shape); the sparse
         # Gauss–Newton on the aligned distance goes on
         assert fit.solver == "newton+sparse_gauss_newton"
@@ -517,7 +517,7 @@ def test_unreachable_target_is_fitted_to_a_stationary_point(crane_target_ico2):
     stops stationary; the gradient ratio against finite differences of the true objective."""
     source, target = crane_target_ico2
     rho0 = np.asarray(half_density_potential(source, Mesh(target, source.topology)))
-    fit = fit_curvature_potential(source, target)
+    fit = fit_curvature_potential(source, target, solver="sparse_gauss_newton")
     start = float(shape_distance(spin_transform(source, rho0).vertices, target,
                                  geometry.vertex_areas(Mesh(target, source.topology))))
     print(f"{fit.solver}: distance {start:.3e} → {fit.distance:.3e}, gradient ratio "
