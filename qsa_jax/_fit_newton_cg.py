@@ -33,7 +33,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._eigen_tangent import EigenTangent, pcg, rho_jacobian
-from ._newton import backtrack
+from ._newton import backtrack, trust_update
 from .dirac import spin_matrix_blocks
 from .fit import _AlignedOutcome, _pairs_residual, _Pairs, _TrueObjective
 from .geometry import face_areas, vertex_areas
@@ -202,10 +202,8 @@ def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
             reason, steps = "no_decrease", steps - 1
             break
         ratio = (state["f"] - trial["f"]) / max(predicted, 1e-300) if alpha == 1.0 else 0.0
-        if ratio > 0.75:
-            mu, radius = max(mu / 8, 1e-14), max(radius, 2.0 * norm)
-        elif ratio < 0.25:
-            mu, radius = mu * 4, (0.5 if alpha == 1.0 else 1.0) * alpha * norm
+        mu, radius = trust_update(ratio, alpha, norm, mu, radius, down=8.0, floor=1e-14,
+                                  cap=np.inf)
         state = trial
         gradient = np.asarray(objective.value_and_gradient(state["rho"])[1])
         grad_norm = float(np.linalg.norm(gradient))

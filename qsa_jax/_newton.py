@@ -134,6 +134,21 @@ def backtrack(trial_at, f0: float, tries: int, shrink: float):
         alpha *= shrink
 
 
+def trust_update(gain: float, alpha: float, norm: float, mu: float, radius: float, *,
+                 down: float = 4.0, floor: float = 1e-8, cap: float = 1e4):
+    """Levenberg–Marquardt damping μ and trust radius after a step of length ``norm`` taken at
+    line-search factor ``alpha`` with gain ratio ``gain`` (actual over model decrease; 0 for a
+    cut step): a good model (> 0.75) divides μ by ``down`` (to ``floor``) and lets the radius
+    grow to twice the step, a poor one (< 0.25) multiplies μ by 4 (to ``cap``) and shrinks the
+    radius to half the step (to the accepted fraction for a cut step). Returns ``(μ, radius)``.
+    """
+    if gain > 0.75:
+        return max(mu / down, floor), max(radius, 2.0 * norm)
+    if gain < 0.25:
+        return min(mu * 4, cap), (0.5 if alpha == 1.0 else 1.0) * alpha * norm
+    return mu, radius
+
+
 @dataclasses.dataclass
 class NewtonOutcome:
     """Result of :func:`constrained_gauss_newton`.

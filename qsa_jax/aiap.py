@@ -87,7 +87,7 @@ from jaxtyping import Array, Float
 
 from . import linalg
 from . import quaternion as quat
-from ._newton import DampedNormalEquations, backtrack, spin_eigen_defect
+from ._newton import DampedNormalEquations, backtrack, spin_eigen_defect, trust_update
 from ._eigen_tangent import (
     EigenTangent,
     diagonal_entries as _diagonal_entries,
@@ -1041,10 +1041,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
             reason, steps = "line_search", steps - 1
             break
         ratio = (state["f"] - trial["f"]) / max(predicted, 1e-300) if alpha == 1.0 else 0.0
-        if ratio > 0.75:
-            mu, radius = max(mu / 4, 1e-8), max(radius, 2.0 * norm)
-        elif ratio < 0.25:
-            mu, radius = min(mu * 4, 1e4), (0.5 if alpha == 1.0 else 1.0) * alpha * norm
+        mu, radius = trust_update(ratio, alpha, norm, mu, radius)
         decrease = (state["f"] - trial["f"]) / max(abs(state["f"]), 1e-300)
         state = trial
         history.append((steps, time.perf_counter() - start, state["f"]))

@@ -20,10 +20,7 @@ from qsa_jax.fit import (
 )
 from qsa_jax.geometry import shape_distance
 
-
-def _smooth_rho(mesh: Mesh, amplitude=2.0):
-    x, y, z = np.asarray(mesh.vertices).T
-    return amplitude * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z)
+from test_fit import _fd_gradient_norm, _smooth_rho
 
 
 @pytest.fixture(scope="module")
@@ -101,22 +98,6 @@ def test_reduced_jacobian_matches_finite_differences_and_dense_autodiff(ico1, sp
                                atol=1e-5 * np.abs(dense_h @ v).max())
 
 
-def _fd_gradient(source, target, rho, **spin_options):
-    """‖∇f‖ by central differences of the aligned distance, one exact spin transform each."""
-    w = geometry.vertex_areas(Mesh(target, source.topology))
-
-    def f(r):
-        x = spin_transform(source, r, warm_start=False, **spin_options).vertices
-        return 0.5 * float(shape_distance(x, target, w)) ** 2
-
-    h, grad = 1e-5, np.empty(len(rho))
-    for i in range(len(rho)):
-        e = np.zeros(len(rho))
-        e[i] = h
-        grad[i] = (f(rho + e) - f(rho - e)) / (2 * h)
-    return np.linalg.norm(grad)
-
-
 def test_unreachable_target_stationary_and_near_the_sparse_gauss_newton_result(ico, crane_target):
     """Default options on the Crane target: Newton stalls, the default newton_cg stops
     stationary (the ratio checked by finite differences of the true objective), every accepted
@@ -132,7 +113,7 @@ def test_unreachable_target_stationary_and_near_the_sparse_gauss_newton_result(i
     assert fit.solver == "newton+newton_cg"
     assert fit.stationary and fit.converged and fit.gradient_ratio <= 1e-4
     assert sgn.stationary and fit.distance <= 1.05 * sgn.distance
-    ratio = _fd_gradient(source, target, fit.rho) / _fd_gradient(source, target, rho0)
+    ratio = _fd_gradient_norm(source, target, fit.rho) / _fd_gradient_norm(source, target, rho0)
     assert ratio <= 1e-4
     losses = [loss for _, _, loss in fit.history]
     assert losses[-1] == min(losses)
