@@ -119,7 +119,7 @@ def test_unreachable_target_stationary_and_near_the_sparse_gauss_newton_result(i
     assert losses[-1] == min(losses)
 
 
-@pytest.mark.parametrize("sigma, max_steps", [(1e-3, 50), (1e-2, 6)])
+@pytest.mark.parametrize("sigma, max_steps", [(1e-3, 50), pytest.param(1e-2, 6, marks=pytest.mark.slow)])
 def test_noisy_target_ends_at_or_below_the_clean_distance(ico, sigma, max_steps):
     """The clean shape is feasible: the fit of a noisy copy ends at or below its distance.
     At noise 1e-3 it stops stationary; at 1e-2 Gauss–Newton creeps on, fitting the noise
@@ -137,6 +137,7 @@ def test_noisy_target_ends_at_or_below_the_clean_distance(ico, sigma, max_steps)
     assert fit.stationary == (sigma < 5e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spin_options", OPTIONS[1:], ids=["face-crane", "project"])
 def test_other_spin_options_and_regulariser_on_an_unreachable_target(ico, crane_target,
                                                                      spin_options):
