@@ -19,9 +19,18 @@ Newton, then the all-at-once sparse Gauss–Newton), Levenberg–Marquardt after
 Adam with a time budget, all from the same start, in the same run; distance, gradient ratio
 (``‖∇_ρ f‖`` end / start), stationarity (ratio ≤ 1e-4), steps and seconds.
 
+``--other-faces``: correspondence-free fitting (``loss="chamfer"``) to targets with other
+faces or none: spot → the Crane-made target remeshed by gpytoolbox ``remesh_botsch`` (mean
+edge length), spot → 20k area-weighted samples of it (seed 0), an icosphere (level 5) → blub.
+Per case: the library (ICP loop, sparse Gauss–Newton on each assignment), the old BFGS path
+(``solver="bfgs"``) and optax Adam on ``chamfer_distance`` for as long as the library took;
+the Chamfer distance, gradient ratio, and trimesh-proximity distances target→fit and
+fit→target (with the true shape's own, for the remesh), relative to the target's RMS radius.
+
 Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
        python benchmarks/bench_fit.py --unreachable [--cases spot_crane ...] [--budget 120]
-Writes benchmarks/results/bench_fit.json (bench_fit_unreachable.json).
+       python benchmarks/bench_fit.py --other-faces [--cases spot_remesh ...] [--max-steps 50]
+Writes benchmarks/results/bench_fit.json (bench_fit_unreachable.json, bench_fit_other_faces.json).
 """
 
 from __future__ import annotations
@@ -89,6 +98,7 @@ def adam(source, target, tol, budget_s, lr):
                 milestones=milestones(history))
 
 
+OTHER_FACES = ("spot_remesh", "spot_cloud", "ico_blub")
 MILESTONES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 STEPS = {"newton": 20, "levenberg_marquardt": 20, "gauss_newton": 8, "bfgs": 60}
 
@@ -193,6 +203,136 @@ def run_unreachable(cases, budget, max_steps):
         print(f"wrote {write_results('bench_fit_unreachable.json', results)}")
 
 
+def other_faces_case(name):
+    """(source, target, true shape or None) of a correspondence-free case (unit radius)."""
+    import gpytoolbox
+
+    if name == "ico_blub":
+        import trimesh
+
+        sphere = trimesh.creation.icosphere(5)
+        return (qsa.Mesh(sphere.vertices, sphere.faces),
+                unit_radius(shared_mesh("crane_blub.obj")), None)
+    source, crane, _ = unreachable_case("spot_crane")
+    true = source.with_vertices(crane)
+    if name == "spot_remesh":
+        faces = np.asarray(source.faces)
+        edge = float(np.mean(np.linalg.norm(crane[faces] - crane[np.roll(faces, 1, 1)], axis=2)))
+        v, f = gpytoolbox.remesh_botsch(np.array(crane), faces.astype(np.int32), 10, edge, True)
+        return source, qsa.Mesh(v, f), true
+    # spot_cloud: 20k area-weighted samples of the Crane-made target, fixed seed
+    return source, sample_surface(true, 20000, seed=0), true
+
+
+def sample_surface(mesh, n, seed):
+    """``n`` points on a mesh, faces drawn by area, uniform in each face."""
+    rng = np.random.default_rng(seed)
+    corners = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    area = np.asarray(qsa.geometry.face_areas(mesh))
+    face = rng.choice(len(area), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    c = corners[face]
+    return c[:, 0] + u[:, None] * (c[:, 1] - c[:, 0]) + v[:, None] * (c[:, 2] - c[:, 0])
+
+
+def surface_distances(fitted, target, true):
+    """Independent measures (trimesh proximity), relative to the target's RMS radius."""
+    import trimesh
+
+    points = np.asarray(target.vertices if isinstance(target, qsa.Mesh) else target)
+    radius = float(qsa.geometry.rms_radius(points, np.ones(len(points))))
+    fit_tm = trimesh.Trimesh(np.asarray(fitted.vertices), np.asarray(fitted.faces), process=False)
+    d_t = trimesh.proximity.closest_point(fit_tm, points)[1] / radius
+    out = dict(target_to_fit_mean=float(d_t.mean()), target_to_fit_max=float(d_t.max()))
+    if isinstance(target, qsa.Mesh):
+        tgt = trimesh.Trimesh(points, np.asarray(target.faces), process=False)
+        d_f = trimesh.proximity.closest_point(tgt, np.asarray(fitted.vertices))[1] / radius
+        out.update(fit_to_target_mean=float(d_f.mean()), fit_to_target_max=float(d_f.max()))
+        if true is not None:
+            d_true = trimesh.proximity.closest_point(tgt, np.asarray(true.vertices))[1] / radius
+            out.update(true_to_target_mean=float(d_true.mean()),
+                       true_to_target_max=float(d_true.max()))
+    return out
+
+
+def adam_chamfer(source, target, budget_s, lr=0.01):
+    """optax Adam on the library's Chamfer distance (normalised, re-assigned every step) with a
+    time budget; the gradient ratio is of the same function."""
+    from qsa_jax.losses import chamfer_distance
+
+    points = jnp.asarray(np.asarray(target.vertices if isinstance(target, qsa.Mesh) else target))
+
+    @jax.jit
+    def value_and_grad(rho):
+        return jax.value_and_grad(lambda r: chamfer_distance(
+            qsa.spin_transform(source, r).vertices, points))(rho)
+
+    rho = jnp.zeros(source.n_vertices)
+    value, grad = value_and_grad(rho)
+    g0 = float(jnp.linalg.norm(grad))
+    opt = optax.adam(lr)
+    state, steps, start = opt.init(rho), 0, time.perf_counter()
+    best = (float(value), rho, g0)
+    while time.perf_counter() - start < budget_s:
+        updates, state = opt.update(grad, state)
+        rho = optax.apply_updates(rho, updates)
+        value, grad = value_and_grad(rho)
+        steps += 1
+        if float(value) < best[0]:
+            best = (float(value), rho, float(jnp.linalg.norm(grad)))
+    return dict(solver="adam (chamfer, baseline)", steps=steps,
+                seconds=time.perf_counter() - start, distance=float(np.sqrt(2 * best[0])),
+                gradient_ratio=best[2] / g0, stationary=best[2] / g0 <= 1e-4, rho=best[1])
+
+
+def run_other_faces(cases, budget, max_steps):
+    """Correspondence-free cases: the ICP loop against BFGS (old path) and Adam, one run."""
+    results = {**machine(), "budget_s": budget, "cases": {}}
+    print(f"machine {machine()}")
+    for name in cases:
+        source, target, true = other_faces_case(name)
+        size = (f"{target.n_vertices} vertices, {target.n_faces} faces"
+                if isinstance(target, qsa.Mesh) else f"{len(target)} points")
+        print(f"\n{name}: source V={source.n_vertices}; target {size}", flush=True)
+        rows = []
+        for label, options in (("library (icp+sparse_gauss_newton)", dict(max_steps=max_steps)),
+                               ("bfgs (chamfer, old path)", dict(solver="bfgs", max_steps=60))):
+            start = time.perf_counter()
+            fit = qsa.fit_curvature_potential(
+                source, target, loss="chamfer",
+                progress=lambda e: print(f"  {e}", flush=True), **options)
+            seconds = time.perf_counter() - start
+            rows.append(dict(solver=label, steps=fit.steps, seconds=seconds,
+                             distance=fit.distance, gradient_ratio=fit.gradient_ratio,
+                             stationary=fit.stationary,
+                             **surface_distances(source.with_vertices(fit.vertices), target, true)))
+        adam_row = adam_chamfer(source, target, min(budget, rows[0]["seconds"]))
+        rho = adam_row.pop("rho")
+        # Adam's best ρ placed as chamfer_distance compares it: centroid and RMS radius
+        x = np.asarray(qsa.spin_transform(source, rho).vertices)
+        y = np.asarray(target.vertices if isinstance(target, qsa.Mesh) else target)
+        xc, yc = x - x.mean(0), y.mean(0)
+        placed = yc + xc * np.sqrt(np.mean(np.sum((y - yc) ** 2, 1)) / np.mean(np.sum(xc**2, 1)))
+        adam_row.update(surface_distances(source.with_vertices(placed), target, true))
+        rows.append(adam_row)
+        load = os.getloadavg()[0]
+        print(f"{'solver':36s} {'steps':>5s} {'seconds':>8s} {'chamfer':>10s} {'grad ratio':>10s} "
+              f"{'t→fit mean':>10s} {'t→fit max':>10s} {'fit→t mean':>10s} stationary (load {load:.1f})")
+        for r in rows:
+            print(f"{r['solver']:36s} {r['steps']:5d} {r['seconds']:8.1f} {r['distance']:10.3e} "
+                  f"{r['gradient_ratio']:10.2e} {r['target_to_fit_mean']:10.2e} "
+                  f"{r['target_to_fit_max']:10.2e} {r.get('fit_to_target_mean', np.nan):10.2e} "
+                  f"{r['stationary']}", flush=True)
+        if "true_to_target_mean" in rows[0]:
+            print(f"true shape to target: mean {rows[0]['true_to_target_mean']:.2e}, "
+                  f"max {rows[0]['true_to_target_max']:.2e}")
+        results["cases"][name] = dict(source_V=source.n_vertices, target=size, load=load,
+                                      rows=rows)
+        print(f"wrote {write_results('bench_fit_other_faces.json', results)}")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--unreachable", action="store_true", help="the unreachable-target cases")
@@ -204,7 +344,12 @@ def main():
     p.add_argument("--tol", type=float, default=1e-6)
     p.add_argument("--meshes", nargs="*", default=["tosca_wolf0.off", "crane_blub.obj"])
     p.add_argument("--adam-budget", type=float, default=120.0, help="seconds for the baseline")
+    p.add_argument("--other-faces", action="store_true",
+                   help="correspondence-free cases (spot_remesh, spot_cloud, ico_blub)")
     args = p.parse_args()
+    if args.other_faces:
+        cases = [c for c in args.cases if c in OTHER_FACES] or list(OTHER_FACES)
+        return run_other_faces(cases, args.budget, args.max_steps)
     if args.unreachable:
         return run_unreachable(args.cases, args.budget, args.max_steps)
     meshes = args.meshes[:1] if args.quick else args.meshes

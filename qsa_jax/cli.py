@@ -292,6 +292,12 @@ def _load_target(path: str):
     return _load(path)
 
 
+def _describe_target(target) -> str:
+    if isinstance(target, np.ndarray):
+        return f"point cloud of {len(target)} points"
+    return f"mesh, {target.n_vertices} vertices"
+
+
 def cmd_fit(args):
     from .fit import fit_curvature_potential
 
@@ -300,7 +306,10 @@ def cmd_fit(args):
     out_mesh = _output(args.out_mesh, args, inputs, _MESH_FORMATS, "--out-mesh")
     png = _output(args.png, args, inputs, (".png",), "--png")
     source, target = _load(args.source), _load_target(args.target)
-    if args.loss != "vertices":
+    if args.loss == "chamfer" and args.solver != "bfgs":
+        method = (f"ICP on the chamfer loss ({_describe_target(target)}), {args.solver} on "
+                  "each assignment")
+    elif args.loss != "vertices":
         method = f"BFGS on the {args.loss} loss"
     else:
         method = args.solver if args.no_newton else f"Newton on (rho, lambda), then {args.solver}"
@@ -310,7 +319,7 @@ def cmd_fit(args):
         smoothness=args.smoothness,
         precondition=None if args.precondition == "none" else args.precondition,
         newton=False if args.no_newton else None,
-        progress=lambda e: _log(f"evaluation {e.step:3d}: loss {e.value:.6e}"))
+        progress=lambda e: _log(f"{e.stage} {e.step:3d}: loss {e.value:.6e}"))
     _save_scalar(out, np.asarray(fit.rho))
     print(f"{fit.solver}: {fit.steps} steps, {'converged' if fit.converged else 'NOT converged'}; "
           f"loss {fit.loss:.3e}; distance to target {fit.distance:.3e} (relative to radius); "

@@ -285,7 +285,8 @@ def fit_curvature_potential(
         raise ValueError(f"solver must be one of {_SOLVERS}, not {solver!r}")
     if loss != "vertices":
         return _fit_correspondence_free(source, target, loss, "zero" if init is None else init,
-                                        tol, atol, max_steps, progress, spin_options)
+                                        solver, tol, atol, max_steps, gradient_tol, progress,
+                                        spin_options)
     init = "half_density" if init is None else init
     if precondition not in ("area", "laplacian", None):
         raise ValueError(f"precondition must be 'area', 'laplacian' or None, not {precondition!r}")
@@ -441,16 +442,21 @@ def _frame(points, weights):
     return centre, jnp.sqrt(jnp.sum(w * jnp.sum((points - centre) ** 2, axis=1)))
 
 
-def _fit_correspondence_free(source, target, loss, init, tol, atol, max_steps, progress,
-                             spin_options) -> FitResult:
-    """Fit (ρ, q) to ``loss(rotate(spin_transform(source, ρ).vertices, q/|q|), target)``.
+def _fit_correspondence_free(source, target, loss, init, solver, tol, atol, max_steps,
+                             gradient_tol, progress, spin_options) -> FitResult:
+    """Fit ρ to a target with other faces or a point cloud (``loss`` "chamfer" or "varifold").
 
-    BFGS on both (the Chamfer's nearest neighbours are re-found at every evaluation).
+    ``"chamfer"`` with ``solver="sparse_gauss_newton"``: the ICP loop of :mod:`qsa_jax._icp`
+    (assignment held fixed, the unreachable-target solver on it, re-assigned; stationary in
+    the true Chamfer distance). ``solver="bfgs"`` and ``"varifold"``: BFGS on (ρ, q), q a
+    rotation of the transformed source (the nearest neighbours re-found at every evaluation).
     """
     from . import losses
 
-    require_sphere(source, "fitting a curvature potential")
-    if isinstance(target, Mesh):
+    source = require_sphere(as_mesh(source, "source"), "fitting a curvature potential")
+    if isinstance(target, Mesh) or type(target).__name__ == "Trimesh" or (
+            isinstance(target, (tuple, list)) and len(target) == 2):
+        target = as_mesh(target, "target")
         points = target.vertices
     elif loss == "varifold":
         raise MeshError("loss='varifold' compares surfaces: pass the target as a Mesh (a point "
@@ -462,6 +468,14 @@ def _fit_correspondence_free(source, target, loss, init, tol, atol, max_steps, p
                             f"{tuple(points.shape)}")
         if not np.all(np.isfinite(np.asarray(points))):
             raise MeshError("the point-cloud target has NaN or infinite coordinates")
+        target = np.asarray(points)
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be at least 1, not {max_steps!r}")
+    if not (np.isfinite(gradient_tol) and 0 < gradient_tol < 1):
+        raise ValueError(f"gradient_tol must be a number in (0, 1), not {gradient_tol!r}")
+    if loss == "chamfer" and solver != "bfgs":
+        return _fit_chamfer(source, target, init, solver, max_steps, gradient_tol, progress,
+                            spin_options)
     rho0 = _initial_rho(source, init, spin_options.get("rho_on", "vertex"))
     progress = progress_callback(progress, legacy=lambda e: (e.step, e.seconds, e.value))
     target_elements = losses.surface_elements(target) if loss == "varifold" else None
@@ -507,6 +521,37 @@ def _fit_correspondence_free(source, target, loss, init, tol, atol, max_steps, p
         converged=bool(sol.result == optx.RESULTS.successful), history=history,
         solver=f"bfgs ({loss})", gradient_ratio=g1 / g0 if g0 > 0 else 0.0,
         stationary=bool((g1 / g0 if g0 > 0 else 0.0) <= STATIONARY_RATIO))
+
+
+def _fit_chamfer(source, target, init, solver, max_steps, gradient_tol, progress,
+                 spin_options) -> FitResult:
+    """The Chamfer fit by the ICP loop (:func:`qsa_jax._icp.fit_chamfer_icp`)."""
+    from ._icp import fit_chamfer_icp
+
+    rho0 = _initial_rho(source, init, spin_options.get("rho_on", "vertex"))
+    report = progress_callback(progress, legacy=lambda e: (e.step, e.seconds, e.value))
+    history, record = _recorder(None)
+    clock = time.perf_counter()
+
+    def on_outer(outer, value, ratio, changed):
+        if report:  # one report per assignment: the Chamfer value on it
+            report(Progress("fit", "assignment", step=outer, seconds=time.perf_counter() - clock,
+                            value=value))
+
+    out = fit_chamfer_icp(source, target, rho0, solver=solver, max_steps=int(max_steps),
+                          inner_steps=_ICP_INNER_STEPS, gradient_tol=gradient_tol,
+                          record=record, on_outer=on_outer, **spin_options)
+    final = spin_transform(source, out["rho"], **spin_options)
+    return FitResult(
+        rho=np.asarray(final.rho), vertices=np.asarray(out["vertices"]), loss=out["value"],
+        distance=float(np.sqrt(2 * max(out["value"], 0.0))), steps=out["outer"] + out["inner"],
+        converged=out["reason"] == "stationary", history=history,
+        solver=f"icp+{solver} (chamfer)", gradient_ratio=float(out["ratio"]),
+        stationary=bool(out["ratio"] <= gradient_tol))
+
+
+#: Gauss–Newton steps on each fixed Chamfer assignment before re-assigning
+_ICP_INNER_STEPS = 2
 
 
 def _fit_result(source, rho, residual, y, weights, steps, converged, history, solver,
@@ -691,30 +736,53 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
 
 # -- all-at-once sparse Gauss–Newton on the aligned distance -----------------------------------
 class _Pairs(eqx.Module):
-    """The objective's correspondences: fit vertex ``index[k]`` against ``points[k]``.
+    """The objective's correspondences: a point of the fit against ``points[k]``.
 
-    ``½ min_{s,R,t} Σ_k w_k |s R x_{index_k} + t − p_k|² / scale²`` with ``Σ w = 1``: the
-    M_V-weighted vertex distance (``index`` = all vertices), or a Chamfer assignment.
+    ``½ min_{s,R,t} Σ_k w_k |s R x̄_k + t − p_k|² / scale²`` with ``Σ w = 1``, where the fit's
+    point is ``x̄_k = x_{index_k}`` (vertex form, ``index`` (K,), ``bary`` None: the
+    M_V-weighted vertex distance, or a Chamfer assignment of fit vertices) or the barycentric
+    combination ``x̄_k = Σ_c bary_kc x_{index_kc}`` of a face's corners (``index`` and ``bary``
+    (K, 3): a target point against its closest point on the fitted surface, the weights held
+    fixed). The fit's points are linear in ``x``: ``x̄ = P x`` (:func:`_pairs_matrix`).
     """
 
     index: jax.Array
     points: jax.Array
     weights: jax.Array
     scale: jax.Array
+    bary: jax.Array | None = None
+
+
+def _paired_points(x, pairs: _Pairs):
+    """The fit's points ``x̄ = P x`` (K, 3) of the pairs."""
+    if pairs.bary is None:
+        return x[pairs.index]
+    return jnp.einsum("kc,kcd->kd", pairs.bary, x[pairs.index])
+
+
+def _pairs_matrix(pairs: _Pairs, n_vertices: int) -> sp.csr_matrix:
+    """The sparse (K, V) matrix ``P`` with ``x̄ = P x`` (a selection, or barycentric rows)."""
+    index = np.asarray(pairs.index)
+    K = index.shape[0]
+    if pairs.bary is None:
+        return sp.csr_matrix((np.ones(K), (np.arange(K), index)), shape=(K, n_vertices))
+    rows = np.repeat(np.arange(K), index.shape[1])
+    return sp.csr_matrix((np.asarray(pairs.bary).reshape(-1), (rows, index.reshape(-1))),
+                         shape=(K, n_vertices))
 
 
 @jax.jit
 def _pairs_residual(x, pairs: _Pairs):
     """Aligned residual rows (K, 3) and the alignment ``(s, R, t)`` (Procrustes, optimal)."""
-    xs = x[pairs.index]
+    xs = _paired_points(x, pairs)
     aligned, similarity = procrustes_align(xs, pairs.points, pairs.weights)
     return jnp.sqrt(pairs.weights)[:, None] * (aligned - pairs.points) / pairs.scale, similarity
 
 
 def _pairs_loss(x, pairs: _Pairs):
-    """``½ Σ w |A x − p|² / scale²`` at the optimal similarity ``A``. Held fixed under
+    """``½ Σ w |A x̄ − p|² / scale²`` at the optimal similarity ``A``. Held fixed under
     differentiation, which gives the exact gradient: ``A`` is a minimiser (envelope theorem)."""
-    xs = x[pairs.index]
+    xs = _paired_points(x, pairs)
     _, (s, rot, t) = procrustes_align(jax.lax.stop_gradient(xs), pairs.points, pairs.weights)
     r = jnp.sqrt(pairs.weights)[:, None] * (s * xs @ rot.T + t - pairs.points) / pairs.scale
     return 0.5 * jnp.sum(r**2)
@@ -839,10 +907,9 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
         # rows of J_spin are vertex-major (7 per vertex): embed the x-block in the first 3
         J_x7 = _embed_rows(J_x, V, 7, 3)
         J_con = sp.hstack([J_spin, J_x7]).tocsr()
-        obj_vals = (sqrt_w[:, None, None] * float(s) * np.asarray(rot)[None]).reshape(-1)
-        kk, a, bb = np.meshgrid(np.arange(K), np.arange(3), np.arange(3), indexing="ij")
-        J_obj = sp.csr_matrix((obj_vals, ((3 * kk + a).ravel(),
-                               (n_rho + 4 * V + 1 + 3 * index[kk] + bb).ravel())), shape=(3 * K, n))
+        # rows 3k + a, columns 3v + b: √w_k P_kv s R_ab
+        J_obj = sp.hstack([sp.csr_matrix((3 * K, n_rho + 4 * V + 1)),
+                           sp.kron(weighted_P, float(s) * np.asarray(rot))])
         J_reg = sp.hstack([G, sp.csr_matrix((G.shape[0], n - n_rho))])
         J = sp.vstack([J_con, J_obj, J_reg]).tocsr()
         residual = np.concatenate([value, np.asarray(state["r"]).reshape(-1),
@@ -860,10 +927,10 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
     grad_norm = float(jnp.linalg.norm(gradient))
     history = [(0, time.perf_counter() - clock, state["f"])]
     normal = DampedNormalEquations()
-    index = np.asarray(pairs.index)
-    K = index.size
     sqrt_w = np.sqrt(np.asarray(pairs.weights)) / float(pairs.scale)
-    count = np.bincount(index, weights=sqrt_w**2, minlength=V)  # objective weight per vertex
+    weighted_P = (sp.diags(sqrt_w) @ _pairs_matrix(pairs, V)).tocsr()
+    K = weighted_P.shape[0]
+    count = np.asarray(weighted_P.power(2).sum(axis=0)).ravel()  # objective weight per vertex
     mu, reason, steps = 1e-2, "max_steps", 0
     for steps in range(1, max_steps + 1):
         if grad_norm <= gradient_tol * g0:
