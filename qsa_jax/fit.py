@@ -220,11 +220,21 @@ def fit_curvature_potential(
         ``"chamfer"``: any Mesh or point cloud; ``"varifold"``: any Mesh.
     loss : {"vertices", "chamfer", "varifold"}
         ``"vertices"`` (default): the M_V-weighted vertex distance after Procrustes alignment
-        (same connectivity). ``"chamfer"`` and ``"varifold"``: the correspondence-free
-        :func:`qsa_jax.losses.chamfer_distance` / :func:`qsa_jax.losses.varifold_distance`
-        (translation and scale normalised away), minimised by BFGS over ρ and a rotation of
-        the transformed source (a unit quaternion, from the identity: pose the target roughly
-        first); ``solver``, ``newton`` and the regularisers do not apply to them.
+        (same connectivity). ``"chamfer"``: the symmetric Chamfer distance after a similarity
+        (Procrustes with scale), each fit vertex against its closest point on the target
+        surface (nearest point of a cloud) and each target point against its closest point on
+        the fitted surface, area-weighted, relative to the target's RMS radius
+        (:mod:`qsa_jax._icp`); minimised by an ICP loop: the assignment held fixed, a few
+        steps of ``solver`` (``"sparse_gauss_newton"``) on it, re-assigned (Anderson
+        extrapolation across assignments), ``max_steps`` assignments at most, stationary when
+        the true Chamfer gradient has fallen to ``gradient_tol`` of its start. The target
+        must be roughly posed: the start matches centroids and radii, not orientations.
+        ``solver="bfgs"`` with ``"chamfer"``, and ``"varifold"``: BFGS over ρ and a rotation
+        of the transformed source (a unit quaternion, from the identity) on
+        :func:`qsa_jax.losses.chamfer_distance` / :func:`qsa_jax.losses.varifold_distance`;
+        the varifold costs O(F_source · F_target) kernel evaluations per evaluation (in
+        blocks, so memory stays linear): decimate large targets first. ``newton`` and the
+        regularisers apply to ``"vertices"`` only.
     init : {"half_density", "zero"}, (V,) array or None
         Start from Eq. (3.6), ρ = (H̃|df̃| − H|df|)/|df| (:func:`half_density_potential`), or 0.
         None: "half_density" for ``loss="vertices"``, "zero" for the others.

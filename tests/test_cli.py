@@ -153,28 +153,52 @@ def test_fit_round_trip_from_files(sphere_file, tmp_path, capsys):
     assert not (tmp_path / "r2.txt").exists()
 
 
-def test_fit_to_a_point_file_with_the_chamfer_loss(sphere_file, tmp_path, capsys):
-    """``qsa fit SOURCE cloud.xyz --loss chamfer``; bad point files give one error line."""
-    from qsa_jax.losses import chamfer_distance
+def _start_chamfer(sphere, points):
+    """The Chamfer value of the unit sphere posed by centroid and radius onto the cloud
+    (trimesh proximity; the fit starts from ρ = 0 there)."""
+    c = points.mean(0)
+    r = np.sqrt(np.mean(np.sum((points - c) ** 2, axis=1)))
+    v = c + sphere.vertices * r / np.sqrt(np.mean(np.sum(sphere.vertices**2, axis=1)))
+    e = trimesh.proximity.closest_point(trimesh.Trimesh(v, sphere.faces, process=False), points)[1]
+    d = np.min(np.linalg.norm(v[:, None] - points[None], axis=2), axis=1)
+    return 0.5 * (0.5 * np.mean(d**2) + 0.5 * np.mean(e**2)) / r**2
 
+
+def test_fit_to_a_point_file_with_the_chamfer_loss(sphere_file, tmp_path, capsys):
+    """``qsa fit SOURCE cloud.xyz|cloud.ply --loss chamfer`` (the ICP loop) end to end; bad point
+    files give one error line. The printed distance is checked against the written mesh by
+    trimesh proximity and a dense nearest-point search."""
     s = trimesh.creation.icosphere(3)
     x, y, _ = s.vertices.T
     bumpy = s.vertices * (1 + 0.1 * np.sin(3 * x) * np.cos(2 * y))[:, None]
     points = trimesh.sample.sample_surface(trimesh.Trimesh(bumpy, s.faces), 1500, seed=1)[0]
     cloud = tmp_path / "cloud.xyz"
     np.savetxt(cloud, points)
-    rho_out = tmp_path / "rho.txt"
-    assert main(["fit", str(sphere_file), str(cloud), "--loss", "chamfer", "--max-steps", "3",
-                 "-o", str(rho_out)]) == 0
-    captured = capsys.readouterr()
-    summary = captured.out.strip().splitlines()[-1]
-    print(summary)
-    assert summary.startswith("bfgs (chamfer):") and "evaluation" in captured.err
-    rho = np.loadtxt(rho_out)
-    assert rho.shape == (642,)
-    loss = float(summary.split("loss ")[1].split(";")[0])
-    start = float(chamfer_distance(load_mesh(sphere_file).vertices, points))
-    assert loss < start
+    ply = tmp_path / "cloud.ply"
+    trimesh.PointCloud(points).export(ply)
+    for path in (cloud, ply):
+        rho_out, mesh_out = tmp_path / f"rho_{path.suffix[1:]}.txt", tmp_path / f"fit_{path.suffix[1:]}.obj"
+        assert main(["fit", str(sphere_file), str(path), "--loss", "chamfer", "--max-steps", "2",
+                     "-o", str(rho_out), "--out-mesh", str(mesh_out)]) == 0
+        captured = capsys.readouterr()
+        summary = captured.out.strip().splitlines()[-1]
+        print(summary)
+        assert summary.startswith("icp+sparse_gauss_newton (chamfer):")
+        assert "assignment   2:" in captured.err and "point cloud of 1500 points" in captured.err
+        assert np.loadtxt(rho_out).shape == (642,)
+        distance = float(summary.split("distance to target ")[1].split(" ")[0])
+        fitted = load_mesh(mesh_out)
+        v, f = np.asarray(fitted.vertices), np.asarray(fitted.faces)
+        e = trimesh.proximity.closest_point(trimesh.Trimesh(v, f, process=False), points)[1]
+        d = np.min(np.linalg.norm(v[:, None] - points[None], axis=2), axis=1)
+        a = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+        w = np.bincount(f.reshape(-1), np.repeat(a / 3, 3), minlength=len(v))
+        r2 = np.mean(np.sum((points - points.mean(0)) ** 2, axis=1))
+        ref = np.sqrt((0.5 * w @ d**2 / w.sum() + 0.5 * np.mean(e**2)) / r2)
+        # the closest points re-found at the written vertices can only be closer (+ rounding
+        # of the printed value and of the .obj coordinates)
+        assert 0.9 * distance <= ref <= distance * 1.01 + 1e-6
+        assert distance < 0.9 * float(np.sqrt(2 * _start_chamfer(s, points)))
     bad = tmp_path / "bad.xyz"
     bad.write_text("1 2\n3 4\n")
     for target, loss_name, words in ((bad, "chamfer", "x y z"), (cloud, "varifold", "point cloud")):
