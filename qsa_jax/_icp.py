@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import cotan_weights, rms_radius, vertex_areas
+from .geometry import rms_radius, vertex_areas
 from .mesh import Mesh
 from .spin import spin_transform
 
@@ -192,19 +192,9 @@ def _anderson(rhos, images, memory):
     return G[-1] - dG @ gamma
 
 
-def _smoothing_rows(source: Mesh, weight: float):
-    """Rows ``G`` with ``½‖Gρ‖² = ½ weight · (area/4π) Σ_edges w_ij (ρ_i − ρ_j)²`` (cotangent
-    Dirichlet energy, scale-free: ρ scales as 1/length)."""
-    from .fit import _regularizer_rows
-
-    area = float(jnp.sum(vertex_areas(source)))
-    edge_w = jnp.sqrt(jnp.maximum(cotan_weights(source), 0.0) * weight * area / (4 * np.pi))
-    return _regularizer_rows(source, edge_w, jnp.zeros(source.n_vertices))
-
-
 def fit_chamfer_icp(source: Mesh, target, rho0, *, solver: str, max_steps: int,
                     inner_steps: int, gradient_tol: float, record, on_outer=None,
-                    memory: int = 5, anneal=(1e-3, 0.3, 6), **spin_options):
+                    memory: int = 5, **spin_options):
     """The ICP loop (module docstring), Anderson-accelerated.
 
     Each outer iteration maps ρ to ``G(ρ)``, the solver's result on the assignment at ρ (the
@@ -212,11 +202,6 @@ def fit_chamfer_icp(source: Mesh, target, rho0, *, solver: str, max_steps: int,
     along the surface, where the true distance does not), so the next iterate is the Anderson
     extrapolation of the last ``memory`` steps (as AA-ICP, Pavlov et al. 2018), kept where its
     Chamfer value is below the plain step's, else the plain step (and the memory restarts).
-    Large deformations start in a smoothed problem: for the first ``anneal[2]`` assignments
-    the solver's objective adds a Dirichlet energy of ρ (:func:`_smoothing_rows`) of weight
-    ``anneal[0] · anneal[1]^k``, which keeps early steps, made with assignments far from the
-    final ones, from roughening ρ and folding the fit into a poor local minimum; from then on
-    the objective is the Chamfer distance alone (and Anderson extrapolation starts).
     Returns a dict: ρ, aligned vertices, value, gradient ratio, outer and inner step counts,
     reason (``"stationary"``, ``"settled"`` or ``"max_steps"``) and the history
     ``(outer, seconds, f, ratio, changed, accelerated)``.
@@ -249,19 +234,15 @@ def fit_chamfer_icp(source: Mesh, target, rho0, *, solver: str, max_steps: int,
         if outer == max_steps:
             break
         previous = (face, value)
-        smoothing = anneal[0] * anneal[1] ** outer if anneal and outer < anneal[2] else 0.0
         out = minimise_pairs(source, state["rho"], state["pairs"], solver=solver,
                              gradient_tol=gradient_tol, g0=g0, max_steps=inner_steps,
-                             regularizer=_smoothing_rows(source, smoothing) if smoothing else None,
                              **spin_options)
         inner += out.steps
         rhos.append(np.asarray(state["rho"]))
         images.append(np.asarray(out.rho))
         plain = _evaluate(source, out.rho, state["pairs"], target, spin_options)
         accelerated = False
-        if smoothing:  # extrapolate only across steps of the same objective
-            rhos, images = rhos[-1:], images[-1:]
-        elif memory and len(rhos) >= 2:
+        if memory and len(rhos) >= 2:
             trial = _evaluate(source, _anderson(rhos, images, memory), state["pairs"], target,
                               spin_options)
             accelerated = trial["f"] < plain["f"]

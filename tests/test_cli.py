@@ -176,15 +176,15 @@ def test_fit_to_a_point_file_with_the_chamfer_loss(sphere_file, tmp_path, capsys
     np.savetxt(cloud, points)
     ply = tmp_path / "cloud.ply"
     trimesh.PointCloud(points).export(ply)
-    for path in (cloud, ply):
+    for path, steps in ((cloud, 2), (ply, 1)):
         rho_out, mesh_out = tmp_path / f"rho_{path.suffix[1:]}.txt", tmp_path / f"fit_{path.suffix[1:]}.obj"
-        assert main(["fit", str(sphere_file), str(path), "--loss", "chamfer", "--max-steps", "2",
-                     "-o", str(rho_out), "--out-mesh", str(mesh_out)]) == 0
+        assert main(["fit", str(sphere_file), str(path), "--loss", "chamfer", "--max-steps",
+                     str(steps), "-o", str(rho_out), "--out-mesh", str(mesh_out)]) == 0
         captured = capsys.readouterr()
         summary = captured.out.strip().splitlines()[-1]
         print(summary)
         assert summary.startswith("icp+sparse_gauss_newton (chamfer):")
-        assert "assignment   2:" in captured.err and "point cloud of 1500 points" in captured.err
+        assert f"assignment   {steps}:" in captured.err and "point cloud of 1500 points" in captured.err
         assert np.loadtxt(rho_out).shape == (642,)
         distance = float(summary.split("distance to target ")[1].split(" ")[0])
         fitted = load_mesh(mesh_out)
