@@ -149,6 +149,24 @@ def unreachable_case(name):
     return source, np.asarray(target.vertices), None
 
 
+def adam_loop(value_and_grad, rho, budget_s, lr):
+    """optax Adam for ``budget_s`` seconds: ``(best (value, ρ, ‖∇‖), ‖∇‖ at the start, steps,
+    start time)``."""
+    value, grad = value_and_grad(rho)
+    g0 = float(jnp.linalg.norm(grad))
+    opt = optax.adam(lr)
+    state, steps, start = opt.init(rho), 0, time.perf_counter()
+    best = (float(value), rho, g0)
+    while time.perf_counter() - start < budget_s:
+        updates, state = opt.update(grad, state)
+        rho = optax.apply_updates(rho, updates)
+        value, grad = value_and_grad(rho)
+        steps += 1
+        if float(value) < best[0]:
+            best = (float(value), rho, float(jnp.linalg.norm(grad)))
+    return best, g0, steps, start
+
+
 def adam_stationary(source, target, budget_s, lr=0.02):
     """optax Adam on the fit's objective with a time budget; gradient ratio by the library's."""
     from qsa_jax.fit import _Pairs, _TrueObjective
@@ -159,18 +177,7 @@ def adam_stationary(source, target, budget_s, lr=0.02):
                    qsa.geometry.rms_radius(y, w))
     objective = _TrueObjective(source, pairs, None, {})
     rho = half_density_potential(source, source.with_vertices(target))
-    value, grad = objective.value_and_gradient(rho)
-    g0 = float(jnp.linalg.norm(grad))
-    opt = optax.adam(lr)
-    state, steps, start = opt.init(rho), 0, time.perf_counter()
-    best = (float(value), rho, g0)
-    while time.perf_counter() - start < budget_s:
-        updates, state = opt.update(grad, state)
-        rho = optax.apply_updates(rho, updates)
-        value, grad = objective.value_and_gradient(rho)
-        steps += 1
-        if float(value) < best[0]:
-            best = (float(value), rho, float(jnp.linalg.norm(grad)))
+    best, g0, steps, start = adam_loop(objective.value_and_gradient, rho, budget_s, lr)
     return dict(solver="adam (baseline)", steps=steps, seconds=time.perf_counter() - start,
                 distance=float(np.sqrt(2 * best[0])), gradient_ratio=best[2] / g0,
                 stationary=best[2] / g0 <= 1e-4)
@@ -269,19 +276,7 @@ def adam_chamfer(source, target, budget_s, lr=0.01):
         return jax.value_and_grad(lambda r: chamfer_distance(
             qsa.spin_transform(source, r).vertices, points))(rho)
 
-    rho = jnp.zeros(source.n_vertices)
-    value, grad = value_and_grad(rho)
-    g0 = float(jnp.linalg.norm(grad))
-    opt = optax.adam(lr)
-    state, steps, start = opt.init(rho), 0, time.perf_counter()
-    best = (float(value), rho, g0)
-    while time.perf_counter() - start < budget_s:
-        updates, state = opt.update(grad, state)
-        rho = optax.apply_updates(rho, updates)
-        value, grad = value_and_grad(rho)
-        steps += 1
-        if float(value) < best[0]:
-            best = (float(value), rho, float(jnp.linalg.norm(grad)))
+    best, g0, steps, start = adam_loop(value_and_grad, jnp.zeros(source.n_vertices), budget_s, lr)
     return dict(solver="adam (chamfer, baseline)", steps=steps,
                 seconds=time.perf_counter() - start, distance=float(np.sqrt(2 * best[0])),
                 gradient_ratio=best[2] / g0, stationary=best[2] / g0 <= 1e-4, rho=best[1])

@@ -420,7 +420,8 @@ def _surface_distance(points, mesh_vertices, faces):
 @pytest.mark.parametrize("loss", ["chamfer", "varifold"])
 def test_correspondence_free_fit_approaches_a_target_with_other_faces(loss):
     """Source: bumpy icosphere(2); target: spin of the finer icosphere(3) surface (other faces)
-    as a sampled point cloud (chamfer) or as its mesh (varifold), moved by a similarity."""
+    as a sampled point cloud (chamfer) or as its mesh (varifold), moved by a similarity. The
+    BFGS path (solver="bfgs"; the ICP default is tested in test_icp.py)."""
     from qsa_jax.losses import chamfer_distance, normalize_points
 
     def bumpy_sphere(level):
@@ -437,7 +438,7 @@ def test_correspondence_free_fit_approaches_a_target_with_other_faces(loss):
                                                3000, seed=0)[0]
     else:
         target = Mesh(moved, fine.faces)
-    fit = fit_curvature_potential(source, target, loss=loss, max_steps=25)
+    fit = fit_curvature_potential(source, target, loss=loss, solver="bfgs", max_steps=25)
     radius = np.sqrt(np.mean(np.sum((moved - moved.mean(0)) ** 2, 1)))
     # the start (ρ = 0, no rotation), placed by centroid and RMS radius as the fit is
     src = np.asarray(source.vertices)

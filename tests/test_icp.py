@@ -171,3 +171,14 @@ def test_chamfer_fit_to_other_faces_and_to_a_point_cloud(kind):
     assert e.mean() < (0.1 if kind == "mesh" else 0.3) * e0.mean()
     assert fit.gradient_ratio < 1e-2 and fit.stationary == (fit.gradient_ratio <= 1e-4)
     assert fit.solver == "icp+sparse_gauss_newton (chamfer)"
+
+
+def test_chamfer_fit_validates_before_computing():
+    source = _bumpy(1)
+    with pytest.raises(ValueError, match="loss='chamfer' takes solver"):
+        qsa.fit_curvature_potential(source, np.zeros((50, 3)), loss="chamfer",
+                                    solver="levenberg_marquardt")
+    with pytest.raises(ValueError, match="max_steps"):
+        qsa.fit_curvature_potential(source, np.ones((50, 3)), loss="chamfer", max_steps=0)
+    with pytest.raises(qsa.MeshError, match="NaN"):
+        qsa.fit_curvature_potential(source, np.full((50, 3), np.nan), loss="chamfer")
