@@ -156,10 +156,11 @@ def minimise_pairs(source: Mesh, rho, pairs, *, solver: str, gradient_tol: float
                            g0=g0, max_steps=max_steps, **spin_options)
 
 
-def initial_pose(x, target: ChamferTarget):
-    """``(s, R, t)`` moving the fit onto the target's centroid and RMS radius (no rotation:
-    the target is assumed roughly posed in the source's orientation)."""
-    w = np.full(len(x), 1.0 / len(x))
+def initial_pose(source: Mesh, x, target: ChamferTarget):
+    """``(s, R, t)`` moving the fit onto the target's area-weighted centroid and RMS radius (no
+    rotation: the target is assumed roughly posed in the source's orientation)."""
+    w = np.asarray(vertex_areas(source.with_vertices(x)))
+    w = w / w.sum()
     centre = w @ x
     radius = np.sqrt(w @ np.sum((x - centre) ** 2, axis=1))
     s = target.radius / radius
@@ -173,7 +174,7 @@ def _evaluate(source, rho, pose_pairs, target, spin_options):
 
     x = np.asarray(spin_transform(source, rho, **spin_options).vertices)
     if pose_pairs is None:
-        s, rot, t = initial_pose(x, target)
+        s, rot, t = initial_pose(source, x, target)
     else:
         _, (s, rot, t) = _pairs_residual(jnp.asarray(x), pose_pairs)
         s, rot, t = float(s), np.asarray(rot), np.asarray(t)
