@@ -142,7 +142,8 @@ def test_chamfer_fit_to_other_faces_and_to_a_point_cloud(kind):
     """A spin-transformed bumpy sphere, subdivided (other faces) or sampled (a cloud), moved by
     a similarity: the ICP fit's reported value is the dense Chamfer value at its vertices, the
     target-to-fit distance falls well below the start's, and the gradient ratio is reported.
-    Measured (12 assignments): the cloud's mean 5.3e-2 → 1.3e-2."""
+    Measured (12 assignments): target-to-fit mean 6.1e-2 → 1.3e-2 (mesh, gradient ratio 1.2e-2)
+    and 5.2e-2 → 1.3e-2 (cloud, 9.2e-3): linear convergence, not yet stationary."""
     source = _bumpy(2)
     true = qsa.spin_transform(source, _rho(source)).mesh
     rng = np.random.default_rng(3)
