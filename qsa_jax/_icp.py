@@ -52,15 +52,19 @@ def closest_on_triangles(p, a, b, c):
     total = va + vb + vc
     v, w = safe(vb, total), safe(vc, total)
     bary = np.stack([1 - v - w, v, w], axis=1)  # interior
+
+    def edge(start, end, num, den):  # the point (1 − u) corner_start + u corner_end
+        u = np.clip(safe(num, den), 0, 1)
+        out = np.zeros((len(u), 3))
+        out[:, start], out[:, end] = 1 - u, u
+        return out
+
     # the regions in Ericson's order of precedence, assigned last-first
-    t = np.clip(safe(d4 - d3, (d4 - d3) + (d5 - d6)), 0, 1)
     regions = [
-        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), np.stack([0 * t, 1 - t, t], 1)),  # BC
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0),
-         np.stack([1 - (u := np.clip(safe(d2, d2 - d6), 0, 1)), 0 * u, u], 1)),  # AC
+        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), edge(1, 2, d4 - d3, (d4 - d3) + (d5 - d6))),  # BC
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), edge(0, 2, d2, d2 - d6)),  # AC
         ((d6 >= 0) & (d5 <= d6), np.array([0.0, 0.0, 1.0])),  # C
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0),
-         np.stack([1 - (u := np.clip(safe(d1, d1 - d3), 0, 1)), u, 0 * u], 1)),  # AB
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), edge(0, 1, d1, d1 - d3)),  # AB
         ((d3 >= 0) & (d4 <= d3), np.array([0.0, 1.0, 0.0])),  # B
         ((d1 <= 0) & (d2 <= 0), np.array([1.0, 0.0, 0.0])),  # A
     ]
