@@ -282,7 +282,8 @@ def adam_chamfer(source, target, budget_s, lr=0.01):
                 gradient_ratio=best[2] / g0, stationary=best[2] / g0 <= 1e-4, rho=best[1])
 
 
-def run_other_faces(cases, budget, max_steps):
+def run_other_faces(cases, budget, max_steps, baseline_steps=60,
+                    results_name="bench_fit_other_faces.json"):
     """Correspondence-free cases: the ICP loop against BFGS (old path) and Adam, one run."""
     results = {**machine(), "budget_s": budget, "cases": {}}
     print(f"machine {machine()}")
@@ -293,7 +294,8 @@ def run_other_faces(cases, budget, max_steps):
         print(f"\n{name}: source V={source.n_vertices}; target {size}", flush=True)
         rows = []
         for label, options in (("library (icp+sparse_gauss_newton)", dict(max_steps=max_steps)),
-                               ("bfgs (chamfer, old path)", dict(solver="bfgs", max_steps=60))):
+                               ("bfgs (chamfer, old path)",
+                                dict(solver="bfgs", max_steps=baseline_steps))):
             start = time.perf_counter()
             fit = qsa.fit_curvature_potential(
                 source, target, loss="chamfer",
@@ -325,7 +327,7 @@ def run_other_faces(cases, budget, max_steps):
                   f"max {rows[0]['true_to_target_max']:.2e}")
         results["cases"][name] = dict(source_V=source.n_vertices, target=size, load=load,
                                       rows=rows)
-        print(f"wrote {write_results('bench_fit_other_faces.json', results)}")
+        print(f"wrote {write_results(results_name, results)}")
 
 
 def main():
@@ -341,10 +343,13 @@ def main():
     p.add_argument("--adam-budget", type=float, default=120.0, help="seconds for the baseline")
     p.add_argument("--other-faces", action="store_true",
                    help="correspondence-free cases (spot_remesh, spot_cloud, ico_blub)")
+    p.add_argument("--baseline-steps", type=int, default=60, help="BFGS steps (--other-faces)")
+    p.add_argument("--results", help="JSON file name in benchmarks/results/ (--other-faces)")
     args = p.parse_args()
     if args.other_faces:
         cases = [c for c in args.cases if c in OTHER_FACES] or list(OTHER_FACES)
-        return run_other_faces(cases, args.budget, args.max_steps)
+        return run_other_faces(cases, args.budget, args.max_steps, args.baseline_steps,
+                               args.results or "bench_fit_other_faces.json")
     if args.unreachable:
         return run_unreachable(args.cases, args.budget, args.max_steps)
     meshes = args.meshes[:1] if args.quick else args.meshes
