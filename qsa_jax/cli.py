@@ -309,6 +309,9 @@ def cmd_fit(args):
     if args.loss == "chamfer" and args.solver != "bfgs":
         method = (f"ICP on the chamfer loss ({_describe_target(target)}), {args.solver} on "
                   "each assignment")
+    elif args.loss == "varifold" and not isinstance(target, np.ndarray):
+        method = (f"BFGS on the varifold loss ({source.n_faces} x {target.n_faces} kernel "
+                  "evaluations per evaluation)")
     elif args.loss != "vertices":
         method = f"BFGS on the {args.loss} loss"
     else:
