@@ -143,6 +143,22 @@ def assign(source: Mesh, aligned, target: ChamferTarget):
                   jnp.asarray(target.radius), jnp.asarray(weights)), face
 
 
+def pairs_solvers() -> dict:
+    """The fit's solvers of a fixed ``_Pairs`` objective, by ``solver=`` name. Each reaches the
+    pairs only through ``_pairs_residual`` / ``_pairs_loss`` / ``_pairs_matrix``, so the
+    barycentric form serves them all."""
+    from . import fit
+
+    solvers = {"sparse_gauss_newton": fit._sparse_gauss_newton}
+    try:  # the matrix-free reduced Gauss–Newton, where this checkout has it
+        from ._fit_newton_cg import reduced_gauss_newton
+    except ImportError:
+        pass
+    else:
+        solvers["newton_cg"] = reduced_gauss_newton
+    return solvers
+
+
 def minimise_pairs(source: Mesh, rho, pairs, *, solver: str, gradient_tol: float, g0: float,
                    max_steps: int, regularizer=None, **spin_options):
     """The fit's unreachable-target solver on a fixed :class:`qsa_jax.fit._Pairs` objective.
@@ -150,9 +166,7 @@ def minimise_pairs(source: Mesh, rho, pairs, *, solver: str, gradient_tol: float
     The one place the ICP loop calls a pairs solver, so any solver of the
     ``(source, ρ₀, pairs, gradient_tol=, g0=, max_steps=)`` form plugs in.
     """
-    from . import fit
-
-    solvers = {"sparse_gauss_newton": fit._sparse_gauss_newton}
+    solvers = pairs_solvers()
     if solver not in solvers:
         raise ValueError(f"loss='chamfer' solves its fixed-assignment steps with one of "
                          f"{tuple(solvers) + ('bfgs',)}, not {solver!r}")

@@ -483,9 +483,11 @@ def _fit_correspondence_free(source, target, loss, init, solver, tol, atol, max_
         raise ValueError(f"max_steps must be at least 1, not {max_steps!r}")
     if not (np.isfinite(gradient_tol) and 0 < gradient_tol < 1):
         raise ValueError(f"gradient_tol must be a number in (0, 1), not {gradient_tol!r}")
-    if loss == "chamfer" and solver not in ("bfgs", "sparse_gauss_newton"):
-        raise ValueError(f"loss='chamfer' takes solver='sparse_gauss_newton' (the ICP loop) or "
-                         f"'bfgs', not {solver!r}")
+    from ._icp import pairs_solvers
+
+    if loss == "chamfer" and solver != "bfgs" and solver not in pairs_solvers():
+        raise ValueError(f"loss='chamfer' takes solver='bfgs' or one of "
+                         f"{tuple(pairs_solvers())} (the ICP loop), not {solver!r}")
     if loss == "chamfer" and solver != "bfgs":
         return _fit_chamfer(source, target, init, solver, max_steps, gradient_tol, progress,
                             spin_options)

@@ -179,7 +179,7 @@ def test_chamfer_fit_to_other_faces_and_to_a_point_cloud(kind):
 
 def test_chamfer_fit_validates_before_computing():
     source = _bumpy(1)
-    with pytest.raises(ValueError, match="loss='chamfer' takes solver"):
+    with pytest.raises(ValueError, match="loss=.chamfer. takes solver=.bfgs. or one of"):
         qsa.fit_curvature_potential(source, np.zeros((50, 3)), loss="chamfer",
                                     solver="levenberg_marquardt")
     with pytest.raises(ValueError, match="max_steps"):
