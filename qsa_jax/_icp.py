@@ -148,15 +148,9 @@ def pairs_solvers() -> dict:
     pairs only through ``_pairs_residual`` / ``_pairs_loss`` / ``_pairs_matrix``, so the
     barycentric form serves them all."""
     from . import fit
+    from ._fit_newton_cg import reduced_gauss_newton
 
-    solvers = {"sparse_gauss_newton": fit._sparse_gauss_newton}
-    try:  # the matrix-free reduced Gauss–Newton, where this checkout has it
-        from ._fit_newton_cg import reduced_gauss_newton
-    except ImportError:
-        pass
-    else:
-        solvers["newton_cg"] = reduced_gauss_newton
-    return solvers
+    return {"newton_cg": reduced_gauss_newton, "sparse_gauss_newton": fit._sparse_gauss_newton}
 
 
 def minimise_pairs(source: Mesh, rho, pairs, *, solver: str, gradient_tol: float, g0: float,

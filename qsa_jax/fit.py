@@ -229,7 +229,7 @@ def fit_curvature_potential(
         surface (nearest point of a cloud) and each target point against its closest point on
         the fitted surface, area-weighted, relative to the target's RMS radius
         (:mod:`qsa_jax._icp`); minimised by an ICP loop: the assignment held fixed, a few
-        steps of ``solver`` (``"sparse_gauss_newton"``) on it, re-assigned (Anderson
+        steps of ``solver`` (``"newton_cg"`` or ``"sparse_gauss_newton"``) on it, re-assigned (Anderson
         extrapolation across assignments), ``max_steps`` assignments at most, stationary when
         the true Chamfer gradient has fallen to ``gradient_tol`` of its start. The target
         must be roughly posed: the start matches centroids and radii, not orientations.
@@ -469,7 +469,7 @@ def _fit_correspondence_free(source, target, loss, init, solver, tol, atol, max_
                              gradient_tol, progress, spin_options) -> FitResult:
     """Fit ρ to a target with other faces or a point cloud (``loss`` "chamfer" or "varifold").
 
-    ``"chamfer"`` with ``solver="sparse_gauss_newton"``: the ICP loop of :mod:`qsa_jax._icp`
+    ``"chamfer"`` with ``solver="newton_cg"`` or ``"sparse_gauss_newton"``: the ICP loop of :mod:`qsa_jax._icp`
     (assignment held fixed, the unreachable-target solver on it, re-assigned; stationary in
     the true Chamfer distance). ``solver="bfgs"`` and ``"varifold"``: BFGS on (ρ, q), q a
     rotation of the transformed source (the nearest neighbours re-found at every evaluation).

@@ -183,7 +183,7 @@ def test_fit_to_a_point_file_with_the_chamfer_loss(sphere_file, tmp_path, capsys
         captured = capsys.readouterr()
         summary = captured.out.strip().splitlines()[-1]
         print(summary)
-        assert summary.startswith("icp+sparse_gauss_newton (chamfer):")
+        assert summary.startswith("icp+newton_cg (chamfer):")
         assert f"assignment   {steps}:" in captured.err and "point cloud of 1500 points" in captured.err
         assert np.loadtxt(rho_out).shape == (642,)
         distance = float(summary.split("distance to target ")[1].split(" ")[0])

@@ -174,7 +174,7 @@ def test_chamfer_fit_to_other_faces_and_to_a_point_cloud(kind):
     # a cloud's nearest samples leave a floor (sample spacing) the mesh target does not
     assert e.mean() < 0.3 * e0.mean()
     assert fit.gradient_ratio < 5e-2 and fit.stationary == (fit.gradient_ratio <= 1e-4)
-    assert fit.solver == "icp+sparse_gauss_newton (chamfer)"
+    assert fit.solver == "icp+newton_cg (chamfer)"  # the fit's default solver on each assignment
 
 
 def test_chamfer_fit_validates_before_computing():
