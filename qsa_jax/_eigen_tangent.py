@@ -225,7 +225,7 @@ def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metri
         if not php > 0:
             break
         alpha = rz / php
-        xp = x @ (hp)  # xᵀ A p
+        xp = x @ hp  # xᵀ A p
         if radius is not None:
             w = metric
             xx, xpw, ppw = x @ (w * x), x @ (w * p), p @ (w * p)
@@ -243,9 +243,3 @@ def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metri
         rz, rz_old = r @ z, rz
         p = z + (rz / rz_old) * p
     return CGResult(x, steps, float(curvature), boundary)
-
-
-def pcg(apply, b, inverse_diagonal, rtol, max_steps):
-    """:func:`truncated_cg` without a radius: ``(x, steps)``."""
-    res = truncated_cg(apply, b, inverse_diagonal, rtol, max_steps)
-    return res.x, res.steps

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from ._eigen_tangent import EigenTangent, pcg, rho_jacobian
+from ._eigen_tangent import EigenTangent, rho_jacobian, truncated_cg
 from ._newton import backtrack, trust_update
 from .dirac import spin_matrix_blocks
 from .fit import _AlignedOutcome, _pairs_residual, _Pairs, _TrueObjective
@@ -184,8 +184,8 @@ def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
             mu = 1e-3 * float(p @ system.hessian(p, 0.0) / (p @ (rho_mass * p)))
         trial = None
         for _ in range(4):  # damp harder until a step decreases f
-            delta, _ = pcg(lambda v: system.hessian(v, mu * rho_mass), -gradient,
-                           1.0 / rho_mass, CG_TOL, cg_max_steps)
+            delta = truncated_cg(lambda v: system.hessian(v, mu * rho_mass), -gradient,
+                                 1.0 / rho_mass, CG_TOL, cg_max_steps).x
             gd, md = float(gradient @ delta), float(mu * (rho_mass @ delta**2))
             norm = float(np.sqrt(rho_mass @ delta**2))
             scale = min(1.0, radius / norm) if norm > 0 else 1.0

@@ -174,8 +174,7 @@ def initial_pose(source: Mesh, x, target: ChamferTarget):
     w = np.asarray(vertex_areas(source.with_vertices(x)))
     w = w / w.sum()
     centre = w @ x
-    radius = np.sqrt(w @ np.sum((x - centre) ** 2, axis=1))
-    s = target.radius / radius
+    s = target.radius / float(rms_radius(jnp.asarray(x), jnp.asarray(w)))
     return s, np.eye(3), target.centre - s * centre
 
 
