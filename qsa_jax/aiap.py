@@ -22,11 +22,13 @@ of step 4 (:func:`aiap_tradeoff`). Three solvers (``solver=``):
   ``c = w/‖Πρ‖²``, so its Gauss–Newton matrix is ``JᵀM_V P J/Σm + c ΠᵀM_VΠ`` with
   ``J = du/dρ′``. J is never formed: implicit differentiation of ``E(ρ′)λ = γM_Vλ`` (Eq. 4.4)
   gives ``δλ = −K B δρ′``, ``B = ∂(E(ρ′)λ)/∂ρ′`` (sparse, closed form per face) and
-  ``K = Q(E − σM_V)⁻¹Qᵀ`` on λ's complement ``Q`` (σ just below γ, one factorisation per
-  step), ``δu_i = 2⟨λ_i, δλ_i⟩/|λ_i|²``. The step solves the damped system by CG
-  preconditioned with ``c(1 + μ)M_V`` (two back-substitutions per iteration, to a relative
-  residual of 0.05); every trial is an exact eigensolve started from the linearised
-  eigenvector, accepted on decrease of (P) itself, with a trust radius on ``‖δρ′‖_{M_V}``.
+  ``K = Q(E − σM_V)⁻¹Qᵀ`` on λ's complement ``Q`` (σ just below γ),
+  ``δu_i = 2⟨λ_i, δλ_i⟩/|λ_i|²``. The step solves the damped system by CG preconditioned
+  with ``c(1 + μ)M_V`` (two back-substitutions per iteration, to a relative residual of 0.03),
+  truncated at a trust radius on ``‖δρ′‖_{M_V}`` (Steihaug–Toint); every trial is an exact
+  eigensolve started from the linearised eigenvector and shift-inverted just below the
+  linearised eigenvalue, accepted on decrease of (P) itself, and its factor of ``E − σM_V``
+  serves the next step's K (one factorisation per step).
 * ``"lbfgs"``: ``optimistix.LBFGS`` on the half-density change ``√(M_V) ρ′``
   (Eq. 3.6, in which the misfit is Euclidean), reverse-mode gradients through the
   eigensolver's implicit VJP.

@@ -574,9 +574,9 @@ def smallest_eigenpair(
         ``tau`` in the factored ``E + tau M``; default ``1e-8 mean(diag E) / mean(m)``.
         A run-time value (it may be traced: a new value does not recompile). With
         ``tau = -sigma``, ``sigma`` just below the smallest eigenvalue (a prediction of
-        it), shift-invert converges in a few solves; if ``E + tau M`` is then not
-        positive definite, the default is used instead (counted in
-        ``linalg.counters()["shift_fallbacks"]``).
+        it), shift-invert converges in a few solves; on the host back ends, if
+        ``E + tau M`` is then not positive definite, the default is used instead (counted
+        in ``linalg.counters()["shift_fallbacks"]``).
     x0 : (V, 4), optional
         Initial guess (e.g. the previous solution in an optimisation loop).
     on_fail : {"raise", "warn"}
