@@ -285,7 +285,11 @@ def _load_target(path: str):
 
         if not os.path.isfile(path):
             raise MeshError(f"{path} does not exist")
-        loaded = trimesh.load(path, process=False)
+        try:
+            loaded = trimesh.load(path, process=False)
+        except (OSError, ValueError, KeyError, IndexError, TypeError) as err:
+            raise MeshError(f"cannot read {path} as a PLY point cloud or mesh: {err} (check the "
+                            "file's header, or give the points as .xyz text)") from err
         if isinstance(loaded, trimesh.PointCloud):
             _log(f"loaded {path}: {len(loaded.vertices)} points")
             return np.asarray(loaded.vertices, dtype=np.float64)

@@ -58,10 +58,18 @@ def test_errors_are_one_line_with_status_2(sphere_file, tmp_path, capsys):
         ["spin", str(sphere_file), "--rho", "sin(x", "-o", str(tmp_path / "a.obj")],
         ["spin", str(sphere_file), "--rho", "log(x - 10)", "-o", str(tmp_path / "a.obj")],
     ]
+    # unreadable fit targets: a missing cloud, a two-column cloud, a PLY that is not one
+    (tmp_path / "two.xyz").write_text("1 2\n3 4\n")
+    (tmp_path / "bad.ply").write_text("not a ply file\n")
+    for name in ("missing.xyz", "two.xyz", "bad.ply"):
+        cases.append(["fit", str(sphere_file), str(tmp_path / name), "--loss", "chamfer",
+                      "-o", str(tmp_path / "rho.txt")])
     for argv in cases:
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert err[-1].startswith(f"qsa {argv[0]}: error:"), err
+        if argv[0] == "fit":  # the message names the file it could not read
+            assert argv[2] in err[-1], err
     assert _digest(sphere_file) == before
 
 
