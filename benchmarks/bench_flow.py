@@ -236,7 +236,7 @@ def main():
             x, y, z = np.asarray(sphere.vertices).T / np.max(np.abs(sphere.vertices))
             target = qsa.spin_transform(sphere, 3.0 * np.sin(2 * x) * y).mesh
             t = time.perf_counter()
-            enc2 = encode(target, sphere=sphere)
+            enc2 = encode(target, sphere=sphere, solver="fixed")
             results["spot_sphere_round_trip"] = {"distance": enc2.distance,
                                                  "max_error": enc2.max_error,
                                                  "solver": enc2.solver, "steps": enc2.steps,
@@ -270,7 +270,7 @@ def encode_spot(mesh, sphere, continuation, results, out):
     key = f"spot_encode_continuation_{continuation}"
     t = time.perf_counter()
     try:
-        enc = encode(mesh, sphere=sphere, continuation=continuation)
+        enc = encode(mesh, sphere=sphere, solver="fixed", continuation=continuation)
         results[key] = {"distance": enc.distance, "max_error": enc.max_error,
                         "solver": enc.solver, "steps": enc.steps,
                         "seconds": time.perf_counter() - t}

@@ -76,14 +76,17 @@ def _gamma_column(z, gamma, *args):
     return jax.jvp(lambda g: _equations(z, g, *args), (gamma,), (jnp.ones_like(gamma),))[1]
 
 
+def _mean_value(z, template: Mesh, base, tangents, radius):
+    """``Σ m_i ρ_i / Σ m_i`` with the masses ``m = M_V`` of the moved sphere (the ``"mean"``
+    normalisation of :func:`qsa_jax.spin.normalize_rho`)."""
+    m = vertex_areas(template.with_vertices(_points(z[:, :2], base, tangents, radius)))
+    return jnp.sum(m * z[:, 2]) / jnp.sum(m)
+
+
 @jax.jit
 def _mean_row(z, template: Mesh, base, tangents, radius):
-    """``Σ m_i(Y) ρ_i / Σ m_i(Y)`` and its gradient in ``z`` (the one dense row)."""
-    def mean(zz):
-        m = vertex_areas(template.with_vertices(_points(zz[:, :2], base, tangents, radius)))
-        return jnp.sum(m * zz[:, 2]) / jnp.sum(m)
-
-    return jax.value_and_grad(mean)(z)
+    """The one dense row: the mean of ρ and its gradient (V, 7)."""
+    return jax.value_and_grad(_mean_value)(z, template, base, tangents, radius)
 
 
 @functools.lru_cache(maxsize=4)
@@ -163,14 +166,15 @@ class SphereSolve:
             column = np.asarray(_gamma_column(z, jnp.asarray(g), *args)).reshape(-1, 1)
             return np.asarray(value).reshape(-1), sp.hstack([J, sp.csr_matrix(column)]).tocsr()
 
+        def rows(x):
+            z, _ = split(x)
+            value, grad = _mean_row(z, args[0], args[1], tangents, self.radius)
+            return np.atleast_1d(np.asarray(value)), np.append(np.asarray(grad), 0.0)[None, :]
+
         z0 = np.column_stack([np.zeros((V, 2)), self.rho, self.lam])
         x0 = np.append(z0.reshape(-1), self.gamma)
-        # the mean is linear in ρ at fixed masses (A x0 is the mean itself at a = 0); the
-        # masses' dependence on the sphere's points enters to first order
-        _, grad = _mean_row(jnp.asarray(z0), self.mesh, jnp.asarray(self.base), tangents,
-                            self.radius)
-        A = np.append(np.asarray(grad).reshape(-1), 0.0)[None, :]
-        out = constrained_gauss_newton(equations, linearize, x0, A, tol=tol, max_steps=max_steps)
+        out = constrained_gauss_newton(equations, linearize, x0, rows, tol=tol,
+                                       max_steps=max_steps)
         z, g = split(out.x)
         z = np.asarray(z)
         if not (np.all(np.isfinite(z)) and np.isfinite(g)):
@@ -181,21 +185,6 @@ class SphereSolve:
         self.residuals = out.residuals
         self.steps += len(out.residuals) - 1
         return bool(out.converged)
-
-    def mean_rho(self) -> float:
-        """``Σ m_i ρ_i / Σ m_i`` with the current sphere's masses."""
-        m = np.asarray(vertex_areas(self.mesh))
-        return float(np.sum(m * self.rho) / np.sum(m))
-
-    def settle(self, *, tol: float = 1e-12, max_steps: int = 30, rounds: int = 4) -> bool:
-        """:meth:`solve`, repeated while the normalisation with the *final* masses exceeds
-        ``tol`` (its row is linearised: a few rounds at most, each of one or two steps)."""
-        for _ in range(rounds):
-            if not self.solve(tol=tol, max_steps=max_steps):
-                return False
-            if abs(self.mean_rho()) < tol:
-                return True
-        return False
 
     def _save(self):
         return (self.base.copy(), self.rho.copy(), self.lam.copy(), self.gamma)
@@ -218,7 +207,7 @@ class SphereSolve:
             saved = self._save()
             self.set_target((1 - t - h) * start + (t + h) * end)
             # points on the way only guide the next: solved to path_tol, the end to tol
-            if self.settle(tol=tol if (t + h >= 1.0 and last) else path_tol,
+            if self.solve(tol=tol if (t + h >= 1.0 and last) else path_tol,
                            max_steps=max_steps):
                 t += h
                 h *= 2
@@ -235,7 +224,8 @@ class SphereSolve:
 
 def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float = 1e-8,
                    max_steps: int = 30,
-                   min_step: float = 1.0 / 256, progress=None, diagnose=False):
+                   min_step: float = 1.0 / 256, centre=None, radius=None,
+                   progress=None):
     """ρ and the sphere's vertex positions with ``spin(sphere, ρ) = targets[-1]`` exactly.
 
     Parameters
@@ -247,6 +237,7 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
     tol : tolerance of the scaled equations and of the normalisation of ρ.
     max_steps : Newton steps per continuation step.
     min_step : smallest continuation step (fraction of a segment) before giving up.
+    centre, radius : the sphere (default: :class:`SphereSolve`'s).
     progress : callable of one :class:`Progress` or None.
 
     Returns
@@ -262,8 +253,8 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
     start = time.perf_counter()
     zero = spin_transform(source, jnp.zeros(source.n_vertices))
     state = SphereSolve(source, np.zeros(source.n_vertices), zero.lam, zero.eigenvalue,
-                        zero.vertices)
-    if not state.settle(tol=tol, max_steps=max_steps):
+                        zero.vertices, centre=centre, radius=radius)
+    if not state.solve(tol=path_tol, max_steps=max_steps):
         raise ConvergenceError("exact encoding: Newton did not converge on the sphere itself "
                                "(ρ = 0); is the source a round sphere with a good triangulation?")
     previous = np.asarray(zero.vertices)
@@ -278,9 +269,6 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
                 progress(Progress("encode", f"segment {k + 1}/{len(targets)} t={t:.4g}",
                                   step=state.steps, seconds=time.perf_counter() - start,
                                   value=float(state.residuals[-1])))
-            if diagnose:
-                m = np.asarray(vertex_areas(state.mesh))
-                print("   area ratio", m.max() / m.min(), "h", h)
 
         if not state.follow(previous, target, tol=tol, path_tol=path_tol,
                             last=k == len(targets) - 1, max_steps=max_steps,

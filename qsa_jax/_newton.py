@@ -175,7 +175,9 @@ def constrained_gauss_newton(equations, linearize, x, constraints=None, *, tol: 
     equations : callable ``x → F(x)`` (1-D NumPy array).
     linearize : callable ``x → (F(x), J)`` with ``J`` a SciPy sparse matrix.
     x : (n,) start.
-    constraints : (k, n) dense array ``A`` or None (k may be 0).
+    constraints : (k, n) dense array ``A`` or None (k may be 0); or a callable
+        ``x → (g(x), ∂g/∂x)`` of k nonlinear dense rows (values (k,), gradient (k, n)), which
+        are then solved with ``F`` (``A x`` stands for ``g(x)`` below).
     tol : stop when ``‖(F, A x)‖ < tol`` (converged).
     max_steps : step limit.
     stall_steps : stop after this many accepted steps in a row that each reduce the norm by less
@@ -196,10 +198,16 @@ def constrained_gauss_newton(equations, linearize, x, constraints=None, *, tol: 
     ([2.0, 3.0], True)
     """
     x = np.asarray(x, dtype=np.float64)
-    A = np.zeros((0, x.size)) if constraints is None else np.asarray(constraints, np.float64)
+    if callable(constraints):
+        rows = constraints
+    else:
+        A = np.zeros((0, x.size)) if constraints is None else np.asarray(constraints, np.float64)
+
+        def rows(z):
+            return A @ z, A
 
     def norm(z):
-        return float(np.sqrt(np.sum(equations(z) ** 2) + np.sum((A @ z) ** 2)))
+        return float(np.sqrt(np.sum(equations(z) ** 2) + np.sum(rows(z)[0] ** 2)))
 
     current = norm(x)
     residuals, mu, slow = [current], 1e-8, 0
@@ -208,7 +216,8 @@ def constrained_gauss_newton(equations, linearize, x, constraints=None, *, tol: 
         if current < tol or slow >= stall_steps:
             break
         value, J = linearize(x)
-        normal.linearize(J, value, rows=A, row_values=A @ x)
+        row_values, A = rows(x)
+        normal.linearize(J, value, rows=A, row_values=row_values)
         while True:
             step = normal.step(mu)
             trial = norm(x + step)

@@ -63,6 +63,7 @@ from .geometry import (
 )
 from .linalg import ConvergenceError, FactorizationError, SparsePattern, solve
 from ._closing import closing_constraints, closing_projection
+from ._encode import exact_encoding
 from .mesh import Mesh, MeshError, require_sphere, require_surface, signed_volume
 from .spin import SpinResult, integrate_lambda, normalize_rho, spin_transform
 
@@ -832,12 +833,14 @@ class Encoding(eqx.Module):
 
     Attributes
     ----------
-    sphere : (V, 3) the round source mesh.
+    sphere : (V, 3) the round source mesh (for ``solver="exact"`` the sphere's vertices as
+        moved on it by the solve: encodings of two meshes then lie on different spheres).
     rho : (V,) curvature potential ("mean"-normalised) with ``spin(sphere, ρ) ≃ mesh``.
     scale, rotation, translation : the similarity taking ``spin(sphere, ρ)`` onto the mesh.
     distance : RMS distance (M_V-weighted) of the decoded mesh to the input / its radius.
     max_error : max vertex distance of the decoded mesh to the input / its radius.
-    solver, steps : the fit's solver and steps.
+    solver, steps : ``"exact"`` (and its Newton steps, all continuation steps together) or
+        the fixed-sphere fit's solver (``"newton"``, ``"levenberg_marquardt"``) and steps.
     """
 
     sphere: Float[Array, "V 3"]
@@ -864,22 +867,50 @@ def decode(encoding: Encoding, rho=None) -> Float[Array, "V 3"]:
     return encoding.scale * v @ encoding.rotation.T + encoding.translation
 
 
-def encode(mesh: Mesh, *, sphere=None, max_steps: int = 0, continuation: bool = True,
-           progress=None, **sphere_options) -> Encoding:
+_ENCODE_SOLVERS = ("exact", "fixed")
+
+
+def encode(mesh: Mesh, *, sphere=None, solver: str = "exact", tol: float = 1e-12,
+           max_steps: int = 0, continuation: bool = True, progress=None,
+           **sphere_options) -> Encoding:
     """``(sphere, ρ)`` with ``spin(sphere, ρ)`` reproducing ``mesh`` up to a similarity.
 
     The sphere is :func:`to_sphere` of the mesh (or the given :class:`SphereResult` or
-    :class:`Mesh`, same connectivity); ρ comes from :func:`qsa_jax.fit.fit_curvature_potential`
-    with the sphere as source: its joint Newton method on ``(ρ, λ)``. With ``continuation``
-    and a flow path (a :class:`SphereResult`), the flow's states are fitted from the sphere
-    backwards to the input, each from the previous ρ: a sphere-to-shape fit in one go starts
-    too far for Newton on real meshes. ``max_steps > 0`` lets Levenberg–Marquardt continue
-    where Newton stalls (slow: minutes on 600 vertices).
+    :class:`Mesh`, same connectivity, its vertices on a sphere).
 
-    Newton converges (to ~1e-12) when the mesh is a spin transformation of the sphere. A mesh
-    flowed to its own sphere generally is not exactly one (the discrete flow composes many spin
-    transformations, each with a Poisson residual), and the distance left is reported: the
-    decoded mesh's error is measured, not assumed (``distance``, ``max_error``).
+    Parameters
+    ----------
+    mesh : closed genus-0 Mesh.
+    sphere : SphereResult, Mesh or None (then ``to_sphere(mesh, **sphere_options)``).
+    solver : {"exact", "fixed"}
+        ``"exact"``: Newton on ρ, the spinor λ, the eigenvalue γ *and* the sphere's vertex
+        positions, which slide on the (exactly round) sphere: the eigen equation (Eqs. 4.4–4.5)
+        and the Poisson equation with the mesh's positions (Eqs. 4.6–4.8) plus the ``"mean"``
+        normalisation of ρ with the sphere's masses are a square system then (module
+        :mod:`qsa_jax._encode`), solved by continuation from the sphere itself (ρ = 0) along
+        the straight line of vertex positions to the mesh. The returned sphere is the moved
+        one: same centre and radius, other vertex positions. ``"fixed"``: the sphere's vertices
+        stay; ρ comes from :func:`qsa_jax.fit.fit_curvature_potential` (joint Newton on
+        ``(ρ, λ)``), which reproduces only meshes that are spin transformations of that sphere
+        (7V equations in 5V + 1 unknowns), but gives encodings of several meshes on one
+        sphere, as :func:`interpolate` needs.
+    tol : ``"exact"``: tolerance of the scaled equations and of the normalisation of ρ.
+    max_steps : ``"exact"``: Newton steps per continuation step (0: 30). ``"fixed"``: 0 runs
+        Newton alone (up to 20 steps), > 0 lets Levenberg–Marquardt continue where Newton
+        stalls (slow: minutes on 600 vertices).
+    continuation : ``"fixed"`` with a :class:`SphereResult`: fit the flow's states from the
+        sphere backwards to the input, each from the previous ρ.
+    progress : None, True or a callable of one :class:`Progress`.
+
+    Returns
+    -------
+    Encoding
+        The decoded mesh's error is measured, not assumed (``distance``, ``max_error``).
+
+    Raises
+    ------
+    ConvergenceError
+        ``"exact"``: the continuation stalled (its step fell below 1/256 of the way).
 
     Example
     -------
@@ -887,12 +918,46 @@ def encode(mesh: Mesh, *, sphere=None, max_steps: int = 0, continuation: bool = 
     >>> np.abs(decode(enc) - mesh.vertices).max()  # doctest: +SKIP
     """
     require_sphere(mesh, "encoding")
+    if solver not in _ENCODE_SOLVERS:
+        raise ValueError(f"solver must be one of {_ENCODE_SOLVERS}, not {solver!r}")
+    if not (tol > 0 and int(max_steps) >= 0):
+        raise ValueError(f"tol must be positive and max_steps ≥ 0, not {tol!r}, {max_steps!r}")
     progress, start = progress_callback(progress), time.perf_counter()
     if sphere is None:
         sphere = to_sphere(mesh, progress=progress, **sphere_options)
     source = _sphere_mesh(sphere)
     if source.topology != mesh.topology:
         raise MeshError("the sphere must have the mesh's connectivity (identical faces)")
+    if solver == "exact":
+        if isinstance(sphere, SphereResult):
+            centre, radius = np.asarray(sphere.centre), sphere.radius
+        else:
+            centre, radius = _best_sphere(np.asarray(source.vertices))
+        vertices, rho, steps = exact_encoding(
+            source, [np.asarray(mesh.vertices)], centre=centre, radius=radius, tol=tol,
+            max_steps=max_steps or 30, progress=progress)
+        source = source.with_vertices(jnp.asarray(vertices))
+        init = normalize_rho(source, jnp.asarray(rho))
+    else:
+        init, steps, solver = _fixed_sphere_rho(mesh, sphere, source, max_steps, continuation,
+                                                progress, start)
+    v = spin_transform(source, init).vertices
+    if not bool(jnp.all(jnp.isfinite(v))):
+        raise ConvergenceError("encode: the decoded mesh is not finite (the spin "
+                               "transformation of the encoding failed); try solver='fixed'")
+    mass = vertex_areas(mesh)
+    aligned, (s, rot, t) = procrustes_align(v, mesh.vertices, mass)
+    radius = float(jnp.sqrt(jnp.max(jnp.sum((mesh.vertices - jnp.mean(mesh.vertices, 0))**2, 1))))
+    err = jnp.linalg.norm(aligned - mesh.vertices, axis=1)
+    return Encoding(sphere=source.vertices, rho=init, scale=float(s),
+                    rotation=rot, translation=t,
+                    distance=float(jnp.sqrt(jnp.sum(mass * err**2) / jnp.sum(mass))) / radius,
+                    max_error=float(jnp.max(err)) / radius, solver=solver, steps=steps,
+                    topology=mesh.topology)
+
+
+def _fixed_sphere_rho(mesh, sphere, source, max_steps, continuation, progress, start):
+    """ρ of :func:`encode`'s ``"fixed"`` solver: the fit's joint Newton on the fixed sphere."""
     targets = [mesh.vertices]
     if continuation and isinstance(sphere, SphereResult):
         # from the source back along the flow: the flow's last state is the source itself
@@ -908,16 +973,7 @@ def encode(mesh: Mesh, *, sphere=None, max_steps: int = 0, continuation: bool = 
         if progress is not None:
             progress(Progress("encode", "fitted", step=len(targets) - 1 - k,
                               seconds=time.perf_counter() - start, value=fit.distance))
-    v = spin_transform(source, init).vertices
-    mass = vertex_areas(mesh)
-    aligned, (s, rot, t) = procrustes_align(v, mesh.vertices, mass)
-    radius = float(jnp.sqrt(jnp.max(jnp.sum((mesh.vertices - jnp.mean(mesh.vertices, 0))**2, 1))))
-    err = jnp.linalg.norm(aligned - mesh.vertices, axis=1)
-    return Encoding(sphere=source.vertices, rho=init, scale=float(s),
-                    rotation=rot, translation=t,
-                    distance=float(jnp.sqrt(jnp.sum(mass * err**2) / jnp.sum(mass))) / radius,
-                    max_error=float(jnp.max(err)) / radius, solver=solver, steps=steps,
-                    topology=mesh.topology)
+    return init, steps, solver
 
 
 def shape_path(sphere, rho, ts) -> Float[Array, "T V 3"]:

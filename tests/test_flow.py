@@ -226,7 +226,7 @@ def test_encode_decode_round_trip(sphere_mesh):
 
     rot = Rotation.from_euler("xyz", [0.3, -0.2, 1.0]).as_matrix()
     target = target.with_vertices(1.7 * np.asarray(target.vertices) @ rot.T + [1.0, 2.0, -3.0])
-    enc = encode(target, sphere=sphere_mesh)
+    enc = encode(target, sphere=sphere_mesh, solver="fixed")
     assert enc.solver == "newton"
     err = np.max(np.linalg.norm(np.asarray(decode(enc)) - np.asarray(target.vertices), axis=1))
     assert err <= 1e-9 * 1.7
@@ -241,7 +241,8 @@ def test_shape_space_paths_and_family(sphere_mesh):
     ra, rb = 2.0 * np.sin(2 * x) * y, 1.5 * z * x
     a = spin_transform(sphere_mesh, ra).mesh
     b = spin_transform(sphere_mesh, rb).mesh
-    ea, eb = encode(a, sphere=sphere_mesh), encode(b, sphere=sphere_mesh)
+    ea = encode(a, sphere=sphere_mesh, solver="fixed")
+    eb = encode(b, sphere=sphere_mesh, solver="fixed")
     frames = np.asarray(interpolate(ea, eb, [0.0, 0.5, 1.0]))
     assert np.allclose(frames[0], from_sphere(sphere_mesh, ea.rho).vertices, atol=1e-12)
     mid = spin_transform(sphere_mesh, 0.5 * (np.asarray(ea.rho) + np.asarray(eb.rho))).vertices
@@ -255,7 +256,7 @@ def test_shape_space_paths_and_family(sphere_mesh):
     assert np.allclose(np.asarray(fam.vertices[0]), np.asarray(spin.vertices), atol=1e-6)
     assert np.all(np.diff(np.asarray(fam.eigenvalues)) > 0)
     assert float(fam.residual[1]) > float(fam.residual[0])
-    other = encode(a, sphere=_bumpy())
+    other = encode(a, sphere=_bumpy(), solver="fixed")
     with pytest.raises(MeshError, match="same sphere"):
         interpolate(ea, other, [0.5])
 

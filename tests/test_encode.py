@@ -1,0 +1,147 @@
+"""Exact encoding of a mesh over a round sphere (qsa_jax._encode, ``encode(solver="exact")``),
+against independent references: dense forward-mode and finite-difference Jacobians, NumPy
+barycentric masses, a NumPy similarity alignment (Umeyama) of the decoded mesh, and a dense
+SciPy generalised eigensolve of E(ρ) on the returned sphere."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+from qsa_jax import Mesh, quaternion as quat
+from qsa_jax import _encode
+from qsa_jax.dirac import spin_matrix_blocks
+from qsa_jax.flow import decode, encode, from_sphere, to_sphere
+from qsa_jax.linalg import ConvergenceError
+
+from conftest import icosphere
+
+
+def _bumpy(sub=2, amp=0.25):
+    v, f = icosphere(sub)
+    x, y = v[:, 0], v[:, 1]
+    return Mesh(v * (1.0 + amp * np.sin(3 * x) * y)[:, None], f)
+
+
+def _masses(v, f):
+    """Barycentric vertex areas, NumPy."""
+    a = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    return np.bincount(f.reshape(-1), np.repeat(a / 3, 3), minlength=len(v))
+
+
+def _umeyama_error(x, y, w):
+    """Max distance / radius of y to the best similarity image of x (weights w), NumPy."""
+    w = w / w.sum()
+    mx, my = w @ x, w @ y
+    xc, yc = x - mx, y - my
+    u, s, vt = np.linalg.svd((w[:, None] * yc).T @ xc)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    scale = np.trace(np.diag(s) @ d) / np.sum(w * np.sum(xc**2, 1))
+    err = np.linalg.norm(scale * xc @ (u @ d @ vt).T + my - y, axis=1)
+    return err.max() / np.max(np.linalg.norm(y - y.mean(0), axis=1))
+
+
+def _dense_smallest_eigenvalue(mesh, rho):
+    """Smallest eigenvalue of ``E(ρ) λ = γ M_V λ``, assembled densely from E's quaternion
+    blocks (4×4 left-multiplication matrices) and solved by SciPy."""
+    t = mesh.topology
+    blocks = spin_matrix_blocks(mesh, jnp.asarray(rho))
+    basis = jnp.eye(4)
+    left = np.asarray(jax.vmap(lambda e: quat.multiply(blocks, e[None, :]), out_axes=2)(basis))
+    V = mesh.n_vertices
+    E = np.zeros((4 * V, 4 * V))
+    for k in range(len(t.pattern_rows)):
+        i, j = t.pattern_rows[k], t.pattern_cols[k]
+        E[4 * i:4 * i + 4, 4 * j:4 * j + 4] += left[k]
+    m = np.repeat(_masses(np.asarray(mesh.vertices), np.asarray(mesh.faces)), 4)
+    return sl.eigh(0.5 * (E + E.T), np.diag(m), eigvals_only=True, subset_by_index=[0, 4])
+
+
+def test_equations_jacobian_matches_forward_mode_and_finite_differences():
+    # the coloured sparse Jacobian of the joint equations (sphere points, ρ, λ) against a dense
+    # jacfwd; the γ column and the normalisation row against central differences
+    v, f = icosphere(1)
+    sphere = Mesh(v, f)
+    rng = np.random.default_rng(0)
+    V = len(v)
+    target = v * (1 + 0.1 * np.sin(3 * v[:, 0]) * v[:, 1])[:, None]
+    lam = np.column_stack([np.ones(V), 0.05 * rng.standard_normal((V, 3))])
+    state = _encode.SphereSolve(sphere, 0.3 * v[:, 2], lam, 0.02, target)
+    tangents = jnp.asarray(_encode._tangents(state.base))
+    args = (state.mesh, jnp.asarray(state.base), tangents, state.radius, state.target,
+            state.scales, state.root)
+    z = jnp.asarray(np.column_stack([0.01 * rng.standard_normal((V, 2)), state.rho, state.lam]))
+    g = jnp.asarray(0.02)
+    _, J = _encode._jacobian(state.topology)(z, g, *args)
+    dense = jax.jacfwd(lambda zz: _encode._equations(zz, g, *args).reshape(-1))(z)
+    dense = np.asarray(dense).reshape(7 * V, 7 * V)
+    assert np.abs(J.toarray() - dense).max() <= 1e-12 * np.abs(dense).max()
+    h = 1e-6
+    fd = (np.asarray(_encode._equations(z, g + h, *args))
+          - np.asarray(_encode._equations(z, g - h, *args))).reshape(-1) / (2 * h)
+    col = np.asarray(_encode._gamma_column(z, g, *args)).reshape(-1)
+    assert np.abs(col - fd).max() <= 1e-7 * np.abs(col).max()
+    # the mean of ρ with the moved sphere's masses (NumPy) and its gradient
+    mean, grad = _encode._mean_row(z, state.mesh, jnp.asarray(state.base), tangents,
+                                   state.radius)
+
+    def numpy_mean(zz):
+        pts = np.asarray(_encode._points(jnp.asarray(zz[:, :2]), jnp.asarray(state.base),
+                                         tangents, state.radius))
+        m = _masses(pts, f)
+        return np.sum(m * zz[:, 2]) / m.sum()
+
+    zn = np.asarray(z)
+    assert float(mean) == pytest.approx(numpy_mean(zn), rel=1e-12)
+    for i, k in ((3, 0), (10, 1), (20, 2)):
+        dz = np.zeros_like(zn)
+        dz[i, k] = h
+        assert float(grad[i, k]) == pytest.approx(
+            (numpy_mean(zn + dz) - numpy_mean(zn - dz)) / (2 * h), rel=1e-6, abs=1e-12)
+
+
+@pytest.fixture(scope="module")
+def bumpy_sphere():
+    mesh = _bumpy()
+    return mesh, to_sphere(mesh, max_steps=10, strict=True)
+
+
+def test_exact_encoding_reproduces_a_real_shape(bumpy_sphere):
+    # the 162-vertex bumpy sphere is not a spin transformation of its sphere (the fixed-sphere
+    # fit leaves 2.8e-2, docs/flow.md); with the sphere's points as unknowns it is encoded to
+    # rounding error, on a sphere that stays exactly round
+    mesh, sphere = bumpy_sphere
+    enc = encode(mesh, sphere=sphere)
+    assert enc.solver == "exact" and enc.steps > 0
+    y = np.asarray(enc.sphere)
+    r = np.linalg.norm(y - np.asarray(sphere.centre), axis=1)
+    assert np.max(np.abs(r - sphere.radius)) <= 1e-12 * sphere.radius
+    assert np.max(np.abs(y - np.asarray(sphere.vertices))) > 1e-3  # the points did move
+    # ρ is "mean"-normalised with the *returned* sphere's masses (NumPy)
+    m = _masses(y, np.asarray(mesh.faces))
+    rho = np.asarray(enc.rho)
+    assert abs(np.sum(m * rho) / m.sum()) <= 1e-12 * np.abs(rho).max()
+    spin = from_sphere(enc, enc.rho)
+    x = np.asarray(mesh.vertices)
+    assert _umeyama_error(np.asarray(spin.vertices), x, _masses(x, np.asarray(mesh.faces))) \
+        <= 1e-9
+    assert enc.max_error <= 1e-9
+    assert np.max(np.linalg.norm(np.asarray(decode(enc)) - x, axis=1)) <= 1e-9
+    # from_sphere's eigenpair is the smallest one of the dense problem (SciPy)
+    dense = _dense_smallest_eigenvalue(enc.mesh, enc.rho)
+    assert float(spin.eigenvalue) == pytest.approx(dense[0], rel=1e-9)
+    assert dense[4] - dense[0] > 1e-3 * abs(dense[4])  # separated: the quaternionic 4-fold
+
+
+def test_exact_encoding_stall_is_a_named_error(bumpy_sphere):
+    mesh, sphere = bumpy_sphere
+    with pytest.raises(ConvergenceError, match="exact encoding"):
+        _encode.exact_encoding(sphere.mesh, [np.asarray(mesh.vertices)], max_steps=1,
+                               min_step=1.0, centre=sphere.centre, radius=sphere.radius)
+    with pytest.raises(ValueError, match="solver"):
+        encode(mesh, sphere=sphere, solver="round")
+    with pytest.raises(ValueError, match="tol"):
+        encode(mesh, sphere=sphere, tol=0.0)
