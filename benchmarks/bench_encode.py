@@ -9,7 +9,8 @@ sphere (max |‖y − c‖ − r| / r); Newton steps and seconds. Baseline measu
 one plain ``spin_transform`` of the sphere (the decode), so that the encode time is also a ratio;
 with ``--fixed`` also the fixed-sphere fit (``solver="fixed"``, the former default) and its error.
 
-Usage: python benchmarks/bench_encode.py [--meshes crane_spot.obj ...] [--fixed]
+Usage: python benchmarks/bench_encode.py [--meshes crane_spot.obj bumpy2 ...] [--fixed] [--progress]
+(``bumpy2``, ``bumpy3``: the generated 162- and 642-vertex bumpy spheres of the tests.)
 Writes benchmarks/results/bench_encode.json (after every mesh).
 """
 
@@ -45,8 +46,21 @@ def reproduction_error(decoded, target, mass):
     return float(err.max() / radius), float(np.sqrt(np.sum(w * err**2)) / radius)
 
 
+def bumpy(subdivisions: int):
+    """The tests' and notebook's bumpy sphere: an icosphere with r = 1 + 0.25 sin(3x) y."""
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions)
+    v = np.asarray(s.vertices, np.float64)
+    return qsa.Mesh(v * (1.0 + 0.25 * np.sin(3 * v[:, 0]) * v[:, 1])[:, None],
+                    np.asarray(s.faces))
+
+
 def run(name, fixed, progress):
-    mesh = shared_mesh(name)
+    if name.startswith("bumpy"):  # bumpy2 (162 V), bumpy3 (642 V): generated
+        mesh = bumpy(int(name[5:]))
+    else:
+        mesh = shared_mesh(name)
     if mesh is None:
         return None
     mesh = unit_radius(mesh)

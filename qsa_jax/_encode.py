@@ -224,7 +224,7 @@ class SphereSolve:
 
 def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float = 1e-8,
                    max_steps: int = 30,
-                   min_step: float = 1.0 / 256, centre=None, radius=None,
+                   min_step: float = 1.0 / 256, centre=None, radius=None, rho=None,
                    progress=None):
     """ρ and the sphere's vertex positions with ``spin(sphere, ρ) = targets[-1]`` exactly.
 
@@ -232,12 +232,14 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
     ----------
     source : Mesh on a round sphere (the flow's sphere).
     targets : sequence of (V, 3) positions, the last one the mesh to encode: the continuation
-        starts at ρ = 0 on ``source`` and follows them in order (each aligned by a similarity
+        starts at ``spin(source, rho)`` and follows them in order (each aligned by a similarity
         onto the previous one, whose frame λ carries).
     tol : tolerance of the scaled equations and of the normalisation of ρ.
     max_steps : Newton steps per continuation step.
     min_step : smallest continuation step (fraction of a segment) before giving up.
     centre, radius : the sphere (default: :class:`SphereSolve`'s).
+    rho : start of the continuation: ``spin(source, rho)``, an exact solution (default 0,
+        the sphere itself, where the Möbius directions are exact gauges: a singular start).
     progress : callable of one :class:`Progress` or None.
 
     Returns
@@ -249,15 +251,22 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
     ------
     ConvergenceError
         When a continuation step would have to fall below ``min_step``.
+
+    Example
+    -------
+    >>> y, rho, steps = exact_encoding(sphere.mesh, [mesh.vertices])  # doctest: +SKIP
+    >>> spin_transform(sphere.mesh.with_vertices(y), rho).vertices  # ≃ mesh  # doctest: +SKIP
     """
     start = time.perf_counter()
-    zero = spin_transform(source, jnp.zeros(source.n_vertices))
-    state = SphereSolve(source, np.zeros(source.n_vertices), zero.lam, zero.eigenvalue,
-                        zero.vertices, centre=centre, radius=radius)
+    rho0 = jnp.zeros(source.n_vertices) if rho is None else jnp.asarray(rho, jnp.float64)
+    first = spin_transform(source, rho0)
+    state = SphereSolve(source, first.rho, first.lam, first.eigenvalue, first.vertices,
+                        centre=centre, radius=radius)
     if not state.solve(tol=path_tol, max_steps=max_steps):
-        raise ConvergenceError("exact encoding: Newton did not converge on the sphere itself "
-                               "(ρ = 0); is the source a round sphere with a good triangulation?")
-    previous = np.asarray(zero.vertices)
+        raise ConvergenceError("exact encoding: Newton did not converge at the start "
+                               "(spin(source, ρ) itself); is the source a round sphere with a "
+                               "good triangulation?")
+    previous = np.asarray(first.vertices)
     weights = vertex_areas(source)
     for k, target in enumerate(targets):
         target, _ = procrustes_align(jnp.asarray(target, jnp.float64), jnp.asarray(previous),
