@@ -9,7 +9,7 @@ equation, the ``"mean"`` normalisation ``Σ m_i(Y) ρ_i = 0`` (with the sphere's
 :func:`qsa_jax.spin_transform` applies it), against 7V + 1 equations of which 3 are dependent
 (the Poisson rows sum to 0) and 3 exact gauges (a rotation of ``Y`` with ``λ ↦ qλ``). The three
 Möbius directions of the smooth theory are only nearly gauges on a mesh: the Jacobian has three
-singular values ~1e-5 of its largest there, which the Levenberg damping holds. The sphere stays
+small singular values there (docs/flow.md), which the Levenberg damping holds. The sphere stays
 exactly round (every iterate is projected onto it); what moves is where its vertices sit, i.e.
 the discrete conformal structure.
 
@@ -17,8 +17,9 @@ Every equation is vertex-local (row i sees the 1-ring of i), so the Jacobian com
 JVPs (:mod:`qsa_jax._sparse_jacobian`) and a step is one sparse Cholesky solve
 (:func:`qsa_jax._newton.constrained_gauss_newton`); the normalisation is its one dense row,
 linearised in the sphere's positions too. A real mesh is reached by continuation: from the
-sphere itself (ρ = 0) along a chain of targets (the flow's states back to the mesh), each
-segment followed on the straight line of vertex positions with an adaptive step.
+sphere itself (ρ = 0) along a chain of targets (:func:`qsa_jax.flow.encode`: the mesh alone),
+each segment followed on the straight line of vertex positions with an adaptive step. Where
+the continuation stalls, a :class:`~qsa_jax.linalg.ConvergenceError` says so (never NaN).
 """
 
 from __future__ import annotations
@@ -224,22 +225,20 @@ class SphereSolve:
 
 def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float = 1e-8,
                    max_steps: int = 30,
-                   min_step: float = 1.0 / 256, centre=None, radius=None, rho=None,
-                   progress=None):
+                   min_step: float = 1.0 / 256, centre=None, radius=None, progress=None):
     """ρ and the sphere's vertex positions with ``spin(sphere, ρ) = targets[-1]`` exactly.
 
     Parameters
     ----------
     source : Mesh on a round sphere (the flow's sphere).
     targets : sequence of (V, 3) positions, the last one the mesh to encode: the continuation
-        starts at ``spin(source, rho)`` and follows them in order (each aligned by a similarity
+        starts at ρ = 0 on ``source`` and follows them in order (each aligned by a similarity
         onto the previous one, whose frame λ carries).
-    tol : tolerance of the scaled equations and of the normalisation of ρ.
+    tol : tolerance of the scaled equations and of the normalisation of ρ at the end.
+    path_tol : the same on the way (points that only guide the next step).
     max_steps : Newton steps per continuation step.
     min_step : smallest continuation step (fraction of a segment) before giving up.
     centre, radius : the sphere (default: :class:`SphereSolve`'s).
-    rho : start of the continuation: ``spin(source, rho)``, an exact solution (default 0,
-        the sphere itself, where the Möbius directions are exact gauges: a singular start).
     progress : callable of one :class:`Progress` or None.
 
     Returns
@@ -258,14 +257,13 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
     >>> spin_transform(sphere.mesh.with_vertices(y), rho).vertices  # ≃ mesh  # doctest: +SKIP
     """
     start = time.perf_counter()
-    rho0 = jnp.zeros(source.n_vertices) if rho is None else jnp.asarray(rho, jnp.float64)
-    first = spin_transform(source, rho0)
+    first = spin_transform(source, jnp.zeros(source.n_vertices))
     state = SphereSolve(source, first.rho, first.lam, first.eigenvalue, first.vertices,
                         centre=centre, radius=radius)
     if not state.solve(tol=path_tol, max_steps=max_steps):
-        raise ConvergenceError("exact encoding: Newton did not converge at the start "
-                               "(spin(source, ρ) itself); is the source a round sphere with a "
-                               "good triangulation?")
+        raise ConvergenceError("exact encoding: Newton did not converge on the sphere itself "
+                               "(ρ = 0); is the source a round sphere with a good "
+                               "triangulation?")
     previous = np.asarray(first.vertices)
     weights = vertex_areas(source)
     for k, target in enumerate(targets):
@@ -285,6 +283,8 @@ def exact_encoding(source: Mesh, targets, *, tol: float = 1e-12, path_tol: float
             raise ConvergenceError(
                 f"exact encoding: the continuation stalled on segment {k + 1} of "
                 f"{len(targets)} (Newton does not converge for steps ≥ {min_step:g} of it); "
-                "encode from a sphere closer to the mesh (more flow steps) or lower min_step")
+                "the straight-line homotopy from the sphere does not reach this mesh (on "
+                "strongly crowded spheres, e.g. spot's, see docs/flow.md); lower min_step, or "
+                "use solver='fixed' for a least-squares encoding")
         previous = target
     return state.base + state.centre, state.rho, state.steps
