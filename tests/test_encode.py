@@ -145,3 +145,21 @@ def test_exact_encoding_stall_is_a_named_error(bumpy_sphere):
         encode(mesh, sphere=sphere, solver="round")
     with pytest.raises(ValueError, match="tol"):
         encode(mesh, sphere=sphere, tol=0.0)
+
+
+def test_gauss_newton_with_nonlinear_dense_rows():
+    # callable constraints: F = x0 − x1 with the circle x0² + x1² = 2 as a dense row → (1, 1)
+    import scipy.sparse as sp
+
+    from qsa_jax._newton import constrained_gauss_newton
+
+    def f(x):
+        return np.array([x[0] - x[1]])
+
+    def rows(x):
+        return np.array([x[0] ** 2 + x[1] ** 2 - 2.0]), np.array([[2 * x[0], 2 * x[1]]])
+
+    out = constrained_gauss_newton(f, lambda x: (f(x), sp.csr_matrix([[1.0, -1.0]])),
+                                   np.array([2.0, 0.5]), rows)
+    assert out.converged and len(out.residuals) <= 10
+    np.testing.assert_allclose(out.x, [1.0, 1.0], atol=1e-12)
