@@ -77,16 +77,18 @@ def run(name, fixed, progress):
         enc = encode(mesh, sphere=sphere, progress=progress)
     except ConvergenceError as exc:  # a named failure is a result
         row["exact_error"] = f"{type(exc).__name__}: {exc}"[:300]
-        return row
-    seconds = time.perf_counter() - t
-    y = np.asarray(enc.sphere) - np.asarray(sphere.centre)
-    decoded = from_sphere(enc, enc.rho).vertices
-    err_max, err_rms = reproduction_error(decoded, mesh.vertices, vertex_areas(mesh))
-    row["exact"] = {"max_error": err_max, "rms_error": err_rms, "steps": enc.steps,
-                    "seconds": seconds, "ratio_to_spin": seconds / row["baseline_spin_seconds"],
-                    "roundness": float(np.max(np.abs(np.linalg.norm(y, axis=1) - sphere.radius))
-                                       / sphere.radius),
-                    "library_max_error": enc.max_error}
+        row["exact_error_seconds"] = time.perf_counter() - t
+    else:
+        seconds = time.perf_counter() - t
+        y = np.asarray(enc.sphere) - np.asarray(sphere.centre)
+        decoded = from_sphere(enc, enc.rho).vertices
+        err_max, err_rms = reproduction_error(decoded, mesh.vertices, vertex_areas(mesh))
+        row["exact"] = {"max_error": err_max, "rms_error": err_rms, "steps": enc.steps,
+                        "seconds": seconds,
+                        "ratio_to_spin": seconds / row["baseline_spin_seconds"],
+                        "roundness": float(np.max(np.abs(np.linalg.norm(y, axis=1)
+                                                         - sphere.radius)) / sphere.radius),
+                        "library_max_error": enc.max_error}
     if fixed:
         t = time.perf_counter()
         old = encode(mesh, sphere=sphere, solver="fixed")

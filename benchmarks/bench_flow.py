@@ -9,7 +9,8 @@ time to the *common* roundness (the worse of the two methods' best, so both reac
 before and after, the Poisson (integrability) residual; the time ratio flow / cMCF. The flow's
 times are after a one-step warm-up call (JIT compilation for the mesh size, reported as
 ``first_call_seconds``). Spot is also
-encoded on its flowed sphere (``--encode``: ``encode``, Newton, continuation along the flow)
+encoded on its flowed sphere (``--encode``: ``encode(solver="fixed")``, the fit's Newton on
+the fixed sphere, continuation along the flow; the exact solver: ``bench_encode.py``)
 and the round-trip errors reported; with ``--figures`` the flow strip and the Fig. 3.3 family
 are drawn into docs/figures/.
 
