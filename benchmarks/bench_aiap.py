@@ -10,9 +10,11 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    true pose (fit.shape_distance). Each solver is run once before timing (compilation); its
    time is the wall time of the whole call (results and metrics included), with the
    factorisations and solved columns it did (qsa_jax.linalg.counters: a load-independent
-   measure of the work); the default solver's time is the median of 3 runs. The plain spin is
+   measure of the work); the default solver's time is the median of 5 runs. The plain spin is
    the median of 3 solves (compiled, each with a new
-   ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call).
+   ρ and ``warm_start=False``, i.e. without the eigensolver's memory of an earlier call). Each
+   of the default solver's 5 runs is also followed by such a plain spin, and the median of the
+   5 pairs' ratios is printed (``times_plain_spin_paired``): each pair sees one machine speed.
    Seconds on this shared machine drift by up to 2× within minutes, so every row also gives
    ``LA×``: its factorisations and solves priced by a factorisation and a back-substitution
    of the same mesh's E timed in the same run (medians of 7), over the plain spin's.
@@ -55,7 +57,8 @@ from qsa_jax.linalg._eigen import shifted_factor
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
-REPEATS = 3  # runs of the default solver and of the plain spin whose median is reported
+REPEATS = 3  # plain spins whose median is the unit
+PAIRS = 5  # runs of the default solver, each followed by a plain spin (paired ratios)
 
 
 def unit_radius(mesh: Mesh) -> Mesh:
@@ -138,19 +141,27 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
     for solver in ("newton_cg", "lbfgs", "newton"):
         aiap_spin_transform(source, rho, weight=weight, solver=solver, max_steps=1)  # compile
         cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
-        # the default solver: median wall time of REPEATS runs, as the plain spin's unit (the
-        # machine's speed drifts within a run), each with ρ scaled by 1 + 1e-9 k so that no
-        # eigensolve is answered from the cache of the run before; the slow old solvers once
-        runs = [counted(lambda k=k: aiap_spin_transform(
-                    source, np.asarray(rho) * (1 + 1e-9 * k), weight=weight, solver=solver, **cap))
-                for k in range(REPEATS if solver == "newton_cg" else 1)]
+        # the default solver: median wall time of PAIRS runs, each with ρ scaled by 1 + 1e-9 k
+        # so that no eigensolve is answered from the cache of the run before, and each followed
+        # by a plain spin: a pair's ratio is measured at one machine speed (it drifts within a
+        # run), and their median is the drift-robust wall ratio; the slow old solvers once
+        runs, pairs = [], []
+        for k in range(PAIRS if solver == "newton_cg" else 1):
+            runs.append(counted(lambda k=k: aiap_spin_transform(
+                source, np.asarray(rho) * (1 + 1e-9 * k), weight=weight, solver=solver, **cap)))
+            if solver == "newton_cg":
+                _, unit, _, _ = counted(lambda k=k: jax.block_until_ready(spin_transform(
+                    source, np.asarray(rho) * (1 + 1e-6 * (k + 7)), warm_start=False).vertices))
+                pairs.append(runs[-1][1] / unit)
         res, _, factorizations, columns = runs[0]
         wall = float(np.median([r[1] for r in runs]))
+        extra = {"times_plain_spin_paired": float(np.median(pairs)),
+                 "paired_ratios": pairs} if pairs else {}
         rows.append(row(solver, source, res.vertices, target, t_plain, steps=res.steps,
                         evaluations=res.evaluations, seconds=wall, solver_seconds=res.seconds,
                         reason=res.reason, objective=res.objective,
                         rho_misfit=res.metrics["rho_misfit"], factorizations=factorizations,
-                        solve_columns=columns))
+                        solve_columns=columns, **extra))
     return rows
 
 
@@ -158,6 +169,11 @@ def show(title, rows):
     print(f"\n{title}")
     print(f"{'solver':22s} {'steps':>5s} {'s':>7s} {'×plain':>7s} {'LA×':>6s} {'edge':>7s} {'area':>7s} "
           f"{'rms→pose':>8s} {'objective':>10s} {'factor.':>7s} {'solves':>6s}")
+    for r in rows:
+        if "paired_ratios" in r:
+            print(f"{r['solver']}: wall / the plain spin run right after it, {len(r['paired_ratios'])}"
+                  f" pairs: {np.round(r['paired_ratios'], 2).tolist()}, median "
+                  f"{r['times_plain_spin_paired']:.2f}×")
     for r in rows:
         print(f"{r['solver']:22s} {r.get('steps', ''):>5} {r.get('seconds', float('nan')):7.2f} "
               f"{r.get('times_plain_spin', float('nan')):7.1f} "
