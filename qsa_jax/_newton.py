@@ -208,6 +208,8 @@ def constrained_gauss_newton(equations, linearize, x, constraints=None, *, tol: 
         if current < tol or slow >= stall_steps:
             break
         value, J = linearize(x)
+        if not (np.all(np.isfinite(value)) and np.all(np.isfinite(J.data))):
+            return NewtonOutcome(x, residuals, False)  # no step from here: the caller falls back
         normal.linearize(J, value, rows=A, row_values=A @ x)
         while True:
             step = normal.step(mu)

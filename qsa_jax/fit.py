@@ -739,7 +739,11 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
     aligned, _ = procrustes_align(jnp.asarray(target_vertices), start.vertices, eqs.mass)
     rhs_target = apply_cotan_laplacian(source, aligned)
     b = poisson_rhs(source, transform_edges(source, start.lam))
-    lam = start.lam * jnp.sqrt(jnp.vdot(b, rhs_target) / jnp.vdot(b, b))
+    # λ ↦ sλ scales b by s²: s² by least squares, unless b points away from the target (then
+    # no s² > 0 fits, and the norms are matched instead of taking the root of a negative)
+    s2 = jnp.vdot(b, rhs_target) / jnp.vdot(b, b)
+    s2 = jnp.where(s2 > 0, s2, jnp.linalg.norm(rhs_target) / jnp.linalg.norm(b))
+    lam = start.lam * jnp.sqrt(s2)
     scales = eqs.scales(start.rho, lam, rhs_target)
     V, n_rho = source.n_vertices, start.rho.shape[0]
     rows = _normalization_rows(source, rho_on, spin_options.get("normalize") or preset["normalize"])

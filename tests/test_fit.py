@@ -407,6 +407,37 @@ def test_constrained_gauss_newton_meets_equations_and_constraints():
     assert out.converged and len(out.residuals) <= 10
     np.testing.assert_allclose(out.x, [2.0, 2.0, 1.0], atol=1e-12)
 
+    # a linearisation that is not finite ends the solve (not converged) instead of a NaN step
+    def bad(x):
+        return f(x), sp.csr_matrix(np.array([[np.nan, 0, 0], [0, 1.0, 1.0]]))
+
+    stuck = constrained_gauss_newton(f, bad, np.array([1.0, 0.0, 0.0]))
+    assert not stuck.converged and stuck.residuals == [np.sqrt(9.0 + 9.0)]
+    np.testing.assert_array_equal(stuck.x, [1.0, 0.0, 0.0])
+
+
+def test_fit_from_a_start_whose_edges_point_away_from_the_target():
+    """On this 162-vertex sphere with a large ρ the Eq. 3.6 start's Poisson right-hand side is
+    anti-correlated with the target's (⟨b, L y⟩ < 0), where the joint Newton's λ scale was the
+    root of a negative number and the fit died on a NaN solve. It now runs to a finite fit no
+    farther from the target than the start (shape_distance of the start, computed here)."""
+    from conftest import sphere_with_rho
+    from qsa_jax.spin import poisson_rhs, transform_edges
+    from qsa_jax.geometry import apply_cotan_laplacian, vertex_areas
+
+    mesh, rho = sphere_with_rho(2, 0.05, 2, 2.0, 1)
+    target = spin_transform(mesh, 1.1 * np.asarray(rho)).vertices
+    guess = half_density_potential(mesh, Mesh(target, mesh.topology))
+    start = spin_transform(mesh, guess)
+    w = vertex_areas(mesh)
+    aligned, _ = procrustes_align(target, start.vertices, w)
+    b = poisson_rhs(mesh, transform_edges(mesh, start.lam))
+    assert float(np.vdot(np.asarray(b), np.asarray(apply_cotan_laplacian(mesh, aligned)))) < 0
+    out = fit_curvature_potential(mesh, target, max_steps=3)
+    d_start = float(shape_distance(start.vertices, target, w))
+    print(f"start {d_start:.4f}, fit {float(out.distance):.4f} ({out.solver}, {out.steps} steps)")
+    assert np.isfinite(float(out.distance)) and float(out.distance) <= d_start
+
 
 # -- correspondence-free losses: other connectivity, point clouds ------------------------------
 def _surface_distance(points, mesh_vertices, faces):
