@@ -253,12 +253,12 @@ def _assemble(mesh, rho, rho_on, normalize):
     return rho, spin_matrix_blocks(mesh, rho, rho_on)
 
 
-def _eigen(mesh, values, generalized, tol, max_steps, backend, warm_start):
+def _eigen(mesh, values, generalized, tol, max_steps, backend, warm_start, shift=None):
     mass = vertex_areas(mesh)
     eig_mass = mass if generalized else jnp.ones_like(mass)
     lam, gamma, info = linalg.smallest_eigenpair(
         vertex_pattern(mesh.topology), values, eig_mass, tol=tol, max_iter=max_steps,
-        backend=backend, warm_start=warm_start)
+        backend=backend, warm_start=warm_start, shift=shift)
     return canonical_eigenvector(eig_mass, lam), gamma, info
 
 
@@ -273,12 +273,12 @@ def _poisson(mesh, rhs, backend):
                                   backend=backend)
 
 
-def _pipeline(mesh, rho, *, rho_on, normalize, generalized, placement, tol, max_steps, backend,
+def _pipeline(mesh, rho, shift, *, rho_on, normalize, generalized, placement, tol, max_steps, backend,
               warm_start, stage=lambda name, f: f):
     """The spin transformation; ``stage(name, f)`` may wrap each stage (for timing)."""
     rho, values = stage("assemble", _assemble)(mesh, rho, rho_on, normalize)
     lam, gamma, info = stage("eigen", _eigen)(mesh, values, generalized, tol, max_steps, backend,
-                                                warm_start)
+                                                warm_start, shift)
     new_edges, rhs = stage("edges", _edges)(mesh, lam)
     raw = stage("poisson", _poisson)(mesh, rhs, backend)
     return SpinResult(
@@ -301,8 +301,11 @@ _spin_jit = jax.jit(_pipeline, static_argnames=_OPTIONS + ("stage",))
 
 @functools.lru_cache(maxsize=None)
 def _jitted_stage(f):
-    # every stage's options are hashable Python values: mark all non-array arguments static
-    return jax.jit(f, static_argnums=tuple(range(2, f.__code__.co_argcount)))
+    # every stage's options are hashable Python values: mark all non-array arguments static,
+    # except the eigensolve's run-time shift
+    code = f.__code__
+    return jax.jit(f, static_argnums=tuple(i for i in range(2, code.co_argcount)
+                                           if code.co_varnames[i] != "shift"))
 
 
 @linalg.error_boundary
@@ -319,6 +322,7 @@ def spin_transform(
     max_steps: int = 200,
     backend: str | None = None,
     warm_start: bool = True,
+    shift=None,
     progress=None,
     conventions: str = "qsa_jax",
     strict: bool = False,
@@ -352,6 +356,18 @@ def spin_transform(
         previous factor) when ρ is close to the last one, e.g. in an optimisation. Results then
         agree to ``tol`` but depend on the call history at that level; ``False`` makes every
         call independent of it (see :func:`qsa_jax.linalg.smallest_eigenpair`).
+    shift : float or scalar array, optional
+        Spectral shift τ of the eigensolve, in the sign convention of
+        :func:`qsa_jax.linalg.smallest_eigenpair`: the eigensolver factors ``E + τ m`` (``m`` =
+        M_V, or 1 with ``generalized=False``). Default (None): τ a tiny positive number, as
+        E is positive semidefinite. Pass ``τ = −σ`` with σ a prediction of the smallest
+        eigenvalue γ from below (e.g. a nearby problem's γ, slightly reduced): shift-invert
+        Lanczos gains a factor ``(γ − σ)/(γ₂ − σ)`` per solve, so it converges in a few solves.
+        A run-time value (traced under ``jit``; a new value does not recompile). If
+        ``E + τ m`` is not positive definite (σ above γ), the default shift is used instead, at
+        the cost of the failed factorisation (counted in
+        ``linalg.counters()["shift_fallbacks"]``). The result and its derivatives do not depend
+        on the shift beyond ``tol``.
     progress : None, True or callable ``(Progress)``, optional
         If given, the stages run one after another (not as one compiled program) and each
         reports a :class:`qsa_jax.Progress` with ``stage`` one of ``assemble``, ``eigen``,
@@ -399,6 +415,7 @@ def spin_transform(
         raise ValueError(f"tol must be a positive number, not {tol!r}")
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be at least 1, not {max_steps!r}")
+    shift = _check_shift(shift)
     mesh = require_surface(as_mesh(mesh), "a spin transformation")
     rho = check_rho(mesh, rho, rho_on)
     options = dict(rho_on=rho_on, normalize=normalize, generalized=bool(generalized),
@@ -406,7 +423,7 @@ def spin_transform(
                    warm_start=bool(warm_start))
     progress = progress_callback(progress, legacy=lambda event: (event.stage, event.seconds))
     if progress is None:
-        return check_health(_spin_jit(mesh, rho, **options), strict=strict)
+        return check_health(_spin_jit(mesh, rho, shift, **options), strict=strict)
 
     def stage(name, f):
         jitted = _jitted_stage(f)
@@ -419,7 +436,19 @@ def spin_transform(
 
         return timed
 
-    return check_health(_pipeline(mesh, rho, stage=stage, **options), strict=strict)
+    return check_health(_pipeline(mesh, rho, shift, stage=stage, **options), strict=strict)
+
+
+def _check_shift(shift):
+    """The shift as a float64 scalar array (NaN: the eigensolver's default); traced values pass."""
+    if shift is None:
+        return jnp.asarray(jnp.nan, jnp.float64)
+    if isinstance(shift, jax.core.Tracer):
+        return jnp.asarray(shift, jnp.float64)
+    value = np.asarray(shift)
+    if value.shape != () or value.dtype.kind not in "fiu" or not np.isfinite(value):
+        raise ValueError(f"shift must be a finite real number (τ of E + τ M) or None, not {shift!r}")
+    return jnp.asarray(value, jnp.float64)
 
 
 def check_health(result: SpinResult, *, strict: bool = False) -> SpinResult:
