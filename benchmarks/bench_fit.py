@@ -19,7 +19,9 @@ shared pieces on that mesh: the library's default path (joint Newton, then the r
 Gauss–Newton ``newton_cg``), ``newton_cg`` without Newton, the all-at-once sparse Gauss–Newton
 after Newton, Levenberg–Marquardt after Newton (``--solvers`` picks rows) and optax Adam with a
 time budget, all from the same start, in the same run; distance, gradient ratio (``‖∇_ρ f‖``
-end / start), stationarity (ratio ≤ 1e-4), steps, seconds and their ratio to the first row.
+end / start), stationarity (ratio ≤ 1e-4), steps, seconds and their ratio to the first row,
+factorisations and solves (linalg counters). ``--compare-shift`` follows each ``newton_cg`` row
+with the same fit without its shifted trial eigensolves (``shifted_trials=False``).
 
 ``--other-faces``: correspondence-free fitting (``loss="chamfer"``) to targets with other
 faces or none: spot → the Crane-made target remeshed by gpytoolbox ``remesh_botsch`` (mean
@@ -32,6 +34,7 @@ fit→target (with the true shape's own, for the remesh), relative to the target
 Usage: python benchmarks/bench_fit.py [--quick] [--tol 1e-6] [--meshes tosca_wolf0.off ...]
        python benchmarks/bench_fit.py --unreachable [--cases spot_crane ...] [--budget 120]
                                       [--solvers newton_cg sparse_gauss_newton ...]
+                                      [--compare-shift]
        python benchmarks/bench_fit.py --other-faces [--cases spot_remesh ...] [--max-steps 50]
 Writes benchmarks/results/bench_fit.json (bench_fit_unreachable.json, bench_fit_other_faces.json).
 """
@@ -39,6 +42,8 @@ Writes benchmarks/results/bench_fit.json (bench_fit_unreachable.json, bench_fit_
 from __future__ import annotations
 
 import argparse
+import contextlib
+import functools
 import os
 import time
 
@@ -203,7 +208,22 @@ def warm_up(source, target):
     return time.perf_counter() - start
 
 
-def run_unreachable(cases, budget, max_steps, solvers):
+@contextlib.contextmanager
+def unshifted_trials():
+    """The reduced solver as before its shifted trials (default-shift trial eigensolves, K
+    factored anew every step): ``reduced_gauss_newton(shifted_trials=False)``."""
+    import qsa_jax._fit_newton_cg as module
+
+    original = module.reduced_gauss_newton
+    module.reduced_gauss_newton = functools.partial(original, shifted_trials=False)
+    try:
+        yield
+    finally:
+        module.reduced_gauss_newton = original
+
+
+def run_unreachable(cases, budget, max_steps, solvers, compare_shift=False,
+                    out="bench_fit_unreachable.json"):
     results = {**machine(), "budget_s": budget, "cases": {}}
     print(f"machine {machine()}")
     for name in cases:
@@ -213,14 +233,26 @@ def run_unreachable(cases, budget, max_steps, solvers):
         compile_s = warm_up(source, target)
         print(f"warm-up (compilation, one reduced step, one Newton step): {compile_s:.1f} s")
         rows = []
-        for key in solvers:
+        runs = [(key, False) for key in solvers]
+        if compare_shift:  # each newton_cg row also without the shifted trials, right after it
+            runs = [r for key in solvers for r in ([(key, False), (key, True)]
+                                                    if key.startswith("newton_cg") else [(key, False)])]
+        for key, unshifted in runs:
             label, options = UNREACHABLE_ROWS[key]
+            label += ", unshifted trials" if unshifted else ""
+            qsa.linalg.reset_counters()
             start = time.perf_counter()
-            fit = qsa.fit_curvature_potential(source, target, max_steps=max_steps, **options)
+            with unshifted_trials() if unshifted else contextlib.nullcontext():
+                fit = qsa.fit_curvature_potential(source, target, max_steps=max_steps, **options)
+            counts = qsa.linalg.counters()
             rows.append(dict(solver=label, steps=fit.steps, seconds=time.perf_counter() - start,
                              distance=fit.distance, gradient_ratio=fit.gradient_ratio,
-                             stationary=fit.stationary, load=os.getloadavg()[0]))
-            print(f"  {label}: {rows[-1]['seconds']:.1f} s", flush=True)
+                             stationary=fit.stationary, load=os.getloadavg()[0],
+                             factorizations=counts["factorizations"], solves=counts["solves"],
+                             shift_fallbacks=counts["shift_fallbacks"]))
+            print(f"  {label}: {rows[-1]['seconds']:.1f} s, {counts['factorizations']} "
+                  f"factorisations, {counts['solves']} solves, {counts['shift_fallbacks']} "
+                  f"shift fallbacks (load {rows[-1]['load']:.1f})", flush=True)
         if budget > 0:
             rows.append(adam_stationary(source, target, budget))
         load = os.getloadavg()[0]
@@ -232,7 +264,7 @@ def run_unreachable(cases, budget, max_steps, solvers):
                   f"{r['distance']:10.3e} {r['gradient_ratio']:10.2e} {r['stationary']}", flush=True)
         results["cases"][name] = dict(V=source.n_vertices, clean_distance=clean, load=load,
                                       compile_s=compile_s, rows=rows)
-        print(f"wrote {write_results('bench_fit_unreachable.json', results)}")
+        print(f"wrote {write_results(out, results)}")
 
 
 def other_faces_case(name):
@@ -364,6 +396,8 @@ def main():
     p.add_argument("--max-steps", type=int, default=50, help="step limit of the library and LM")
     p.add_argument("--solvers", nargs="*", default=list(UNREACHABLE_ROWS),
                    choices=list(UNREACHABLE_ROWS), help="rows of --unreachable (Adam: --budget)")
+    p.add_argument("--compare-shift", action="store_true",
+                   help="--unreachable: each newton_cg row also with unshifted trial eigensolves")
     p.add_argument("--quick", action="store_true", help="wolf0 only, fewer steps")
     p.add_argument("--tol", type=float, default=1e-6)
     p.add_argument("--meshes", nargs="*", default=["tosca_wolf0.off", "crane_blub.obj"])
@@ -371,14 +405,15 @@ def main():
     p.add_argument("--other-faces", action="store_true",
                    help="correspondence-free cases (spot_remesh, spot_cloud, ico_blub)")
     p.add_argument("--baseline-steps", type=int, default=60, help="BFGS steps (--other-faces)")
-    p.add_argument("--results", help="JSON file name in benchmarks/results/ (--other-faces)")
+    p.add_argument("--results", help="JSON file name in benchmarks/results/ (--other-faces, --unreachable)")
     args = p.parse_args()
     if args.other_faces:
         cases = [c for c in args.cases if c in OTHER_FACES] or list(OTHER_FACES)
         return run_other_faces(cases, args.budget, args.max_steps, args.baseline_steps,
                                args.results or "bench_fit_other_faces.json")
     if args.unreachable:
-        return run_unreachable(args.cases, args.budget, args.max_steps, args.solvers)
+        return run_unreachable(args.cases, args.budget, args.max_steps, args.solvers,
+                               args.compare_shift, args.results or "bench_fit_unreachable.json")
     meshes = args.meshes[:1] if args.quick else args.meshes
     scale = 0.5 if args.quick else 1.0
     results = {**machine(), "tol": args.tol, "meshes": {}}

@@ -19,7 +19,11 @@ Levenberg–Marquardt with a trust radius on ``‖δ‖_M``: each step solves
 exact gradient of the true objective by autodiff through :func:`qsa_jax.spin_transform`), every
 trial is an exact spin transformation accepted by the backtracking line search on the true
 objective (:func:`qsa_jax._newton.backtrack`), and the fit stops when ``‖∇f‖`` has fallen to
-``gradient_tol`` of its start. Derivation and measurements: ``docs/numerics.md``
+``gradient_tol`` of its start. Each trial's eigensolve is shift-inverted just below the
+linearised eigenvalue ``γ + δγ``, ``δγ = λᵀ B N δ`` (``spin_transform(..., shift=−σ)``, σ as in
+AIAP's ``newton_cg``, :func:`qsa_jax.aiap._trial_shift`), so it converges in a few solves, and
+the accepted trial's factor of ``E − σm`` is the next step's ``K`` when ``0 < γ′ − σ ≤ 10⁻²γ′``
+(:class:`~qsa_jax._eigen_tangent.EigenTangent`'s ``shift=``). Derivation and measurements: ``docs/numerics.md``
 ("Unreachable targets").
 """
 from __future__ import annotations
@@ -33,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._eigen_tangent import EigenTangent, rho_jacobian, truncated_cg
+from .aiap import _trial_shift
 from ._newton import backtrack, trust_update
 from .dirac import spin_matrix_blocks
 from .fit import _AlignedOutcome, _pairs_residual, _Pairs, _TrueObjective
@@ -80,7 +85,9 @@ class ReducedGaussNewton:
     Parameters
     ----------
     source : Mesh
-    state : dict with ``rho`` (normalised), ``lam`` and ``gamma`` of ``spin_transform``.
+    state : dict with ``rho`` (normalised), ``lam`` and ``gamma`` of ``spin_transform``, and
+        ``shift``, the τ its eigensolve factored (None: the default), whose factor of
+        ``E + τm`` then serves ``K`` if τ lies just below ``−γ``.
     pairs : the objective's correspondences.
     regularizer : sparse ``G`` (rows of the residual ``G ρ``) or None.
     options : dict with ``rho_on``, ``normalize``, ``generalized``, ``placement``, ``backend``.
@@ -94,7 +101,8 @@ class ReducedGaussNewton:
         values = spin_matrix_blocks(source, state["rho"], rho_on)
         B = rho_jacobian(source, state["rho"], state["lam"], rho_on)
         self.tangent = EigenTangent(source, state["lam"], values, state["gamma"], B, mass,
-                                    "newton_cg")
+                                    "newton_cg", shift=state.get("shift"))
+        self.B = B
         n = state["rho"].shape[0]
         self.G = sp.csr_matrix((0, n)) if regularizer is None else sp.csr_matrix(regularizer)
 
@@ -109,6 +117,10 @@ class ReducedGaussNewton:
         if o["normalize"] == "none":
             return np.asarray(y)
         return np.asarray(_normalize_vjp(jnp.asarray(y), self.source, o["rho_on"], o["normalize"]))
+
+    def dgamma(self, v) -> float:
+        """``δγ = λᵀ B N v`` (Σ m|λ|² = 1), the first-order change of the eigenvalue along ρ + v."""
+        return float(np.sum(np.asarray(self.lam).ravel() * (self.B @ self._n(v))))
 
     def jv(self, v):
         """``J v`` (K, 3): the change of the aligned residual along ρ + v (first order)."""
@@ -143,13 +155,14 @@ def _options(spin_options) -> dict:
 
 def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
                          gradient_tol: float, g0: float, max_steps: int = 100,
-                         cg_max_steps: int = 100, on_step=None,
+                         cg_max_steps: int = 100, on_step=None, shifted_trials: bool = True,
                          **spin_options) -> _AlignedOutcome:
     """Minimise the aligned distance ``f(ρ)`` over exact spin transformations: Levenberg–
     Marquardt in ρ alone, each step a matrix-free CG on the Gauss–Newton system of
     :class:`ReducedGaussNewton` (module docstring). Stops when ``‖∇_ρ f‖ ≤ gradient_tol · g0``
     (``"stationary"``), when no damped step decreases ``f`` (``"no_decrease"``) or after
-    ``max_steps``.
+    ``max_steps``. ``shifted_trials=False`` solves every trial with the default shift and
+    factors ``K`` anew each step (the earlier path, kept for the benchmark's comparison).
     """
     clock = time.perf_counter()
     options = _options(spin_options)
@@ -159,13 +172,13 @@ def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
                           else face_areas(source))
     rho_mass = rho_mass / rho_mass.sum()
 
-    def project(rho):
-        res = spin_transform(source, rho, **spin_options)
+    def project(rho, shift=None):
+        res = spin_transform(source, rho, shift=shift, **spin_options)
         r, _ = _pairs_residual(res.vertices, pairs)
         value = 0.5 * float(jnp.sum(r**2))
         if G is not None:
             value += 0.5 * float(np.sum((G @ np.asarray(res.rho))**2))
-        return dict(rho=res.rho, lam=res.lam, gamma=res.eigenvalue, f=value)
+        return dict(rho=res.rho, lam=res.lam, gamma=res.eigenvalue, f=value, shift=shift)
 
     state = project(jnp.asarray(rho0))
     gradient = np.asarray(objective.value_and_gradient(state["rho"])[1])
@@ -192,8 +205,11 @@ def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
             delta, norm = scale * delta, scale * norm
             # CG from 0 keeps δᵀH_μδ = −gᵀδ, so the model decrease needs no further product
             predicted = -(scale * gd + 0.5 * scale**2 * (-gd - md))
+            gamma = float(state["gamma"])
+            dgamma = system.dgamma(delta) if shifted_trials else None
             alpha, candidate, _ = backtrack(
-                lambda a: project(state["rho"] + a * jnp.asarray(delta)), state["f"], 4, 0.25)
+                lambda a: project(state["rho"] + a * jnp.asarray(delta), None if dgamma is None
+                                  else _trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
             if candidate["f"] < state["f"]:
                 trial = candidate
                 break
