@@ -13,13 +13,19 @@ encoded on its flowed sphere (``--encode``: ``encode``, Newton, continuation alo
 and the round-trip errors reported; with ``--figures`` the flow strip and the Fig. 3.3 family
 are drawn into docs/figures/.
 
+``--compare-shift`` also times the flow without the predicted eigensolve shifts
+(``_curvature_flow(predict_shift=False)``) in the same run, before the shifted one; both start
+from cleared linalg caches, and the linalg counters (factorisations, solves) are recorded.
+
 Usage: python benchmarks/bench_flow.py [--quick] [--encode [--figures]] [--meshes ...] [--out F]
+                                       [--compare-shift]
 Writes benchmarks/results/bench_flow.json (after every mesh).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -96,7 +102,25 @@ def profile_step(mesh):
     return stages
 
 
-def run(name, flow_steps, cmcf_steps, project_at):
+def timed_flow(mesh, flow_steps, predict_shift=True):
+    """``willmore_flow`` from cleared linalg caches (no result-cache hit on the warm-up's first
+    step), with or without the predicted eigensolve shifts; ``(path, seconds, counters)``."""
+    import qsa_jax.flow as flow_module
+
+    base = flow_module._curvature_flow
+    qsa.linalg.clear_cache()
+    qsa.linalg.reset_counters()
+    flow_module._curvature_flow = functools.partial(base, predict_shift=predict_shift)
+    try:
+        t = time.perf_counter()
+        path = willmore_flow(mesh, max_steps=flow_steps, tol=None)
+        seconds = time.perf_counter() - t
+    finally:
+        flow_module._curvature_flow = base
+    return path, seconds, qsa.linalg.counters()
+
+
+def run(name, flow_steps, cmcf_steps, project_at, compare_shift=False):
     mesh = qsa.load_mesh(DATA / name)
     v0, f = np.asarray(mesh.vertices), mesh.faces
     ang0 = corner_angles_np(v0, f)
@@ -108,9 +132,15 @@ def run(name, flow_steps, cmcf_steps, project_at):
         sphere_projection(mesh)
     except FlowError:
         pass
-    t = time.perf_counter()
-    path = willmore_flow(mesh, max_steps=flow_steps, tol=None)
-    flow_total = time.perf_counter() - t
+    unshifted = None
+    if compare_shift:  # the flow without the predicted shifts, in the same run, first
+        path_u, seconds_u, counts_u = timed_flow(mesh, flow_steps, predict_shift=False)
+        unshifted = dict(total_seconds=seconds_u, steps=path_u.steps, rejected=path_u.rejected,
+                         seconds=np.asarray(path_u.seconds).tolist(),
+                         roundness=np.asarray(path_u.roundness).tolist(),
+                         factorizations=counts_u["factorizations"], solves=counts_u["solves"],
+                         load=os.getloadavg()[0])
+    path, flow_total, counts = timed_flow(mesh, flow_steps)
     t = time.perf_counter()
     cm = cmcf(v0, f, delta=1e-2, max_steps=cmcf_steps)
     cm_total = time.perf_counter() - t
@@ -144,6 +174,14 @@ def run(name, flow_steps, cmcf_steps, project_at):
                  "min_angle_after": float(corner_angles_np(cm["vertices"][-1], f).min())},
     }
     row["time_ratio_flow_over_cmcf"] = (ft / ct) if (ft is not None and ct) else None
+    row["flow"].update(factorizations=counts["factorizations"], solves=counts["solves"],
+                       shift_fallbacks=counts["shift_fallbacks"], load=os.getloadavg()[0])
+    if unshifted is not None:
+        us, uf = first_reach(np.asarray(path_u.roundness), np.asarray(path_u.seconds), common)
+        unshifted.update(steps_to_common=us, seconds_to_common=uf,
+                         time_ratio_flow_over_cmcf=(uf / ct) if (uf is not None and ct) else None)
+        row["flow_unshifted"] = unshifted
+        row["shift_speedup_total"] = unshifted["total_seconds"] / flow_total
     # round (≤ 1e-4): each method until its roundness ≤ project_at, then to_sphere's projection
     # (the flow's prefix is exactly to_sphere's flow: same options, stopped at project_at)
     row["project_at"] = project_at
@@ -178,6 +216,8 @@ def main():
     ap.add_argument("--figures", action="store_true", help="with --encode: draw docs/figures")
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--meshes", nargs="*")
+    ap.add_argument("--compare-shift", action="store_true",
+                    help="also time the flow without its predicted eigensolve shifts")
     ap.add_argument("--project-at", type=float, default=0.05,
                     help="roundness at which to_sphere projects onto the sphere")
     args = ap.parse_args()
@@ -187,7 +227,7 @@ def main():
     for name in names:
         try:
             mesh, path, row = run(name, 6 if args.quick else 10, 40 if args.quick else 100,
-                                  args.project_at)
+                                  args.project_at, args.compare_shift)
         except FlowError as exc:  # a named failure is a result: record it and go on
             results["meshes"].append({"mesh": name, "flow_error": str(exc)})
             print(f"{name}: {type(exc).__name__}: {exc}", flush=True)
@@ -214,6 +254,16 @@ def main():
                       f"{r['projection_angle_change_mean']:.3f} deg mean) angle distortion "
                       f"{r['angle_distortion_mean']:.2f}/{r['angle_distortion_max']:.1f} min angle "
                       f"{r['min_angle_after']:.2f} W/4pi-1 {r['w_excess']:.3g}"), flush=True)
+        if "flow_unshifted" in row:
+            u = row["flow_unshifted"]
+            print(f"    flow {fl['steps']} steps {fl['total_seconds']:.2f}s ({fl['factorizations']} "
+                  f"factorisations, {fl['solves']} solves, {fl['shift_fallbacks']} shift "
+                  f"fallbacks, load {fl['load']:.1f}); without the predicted shifts {u['steps']} "
+                  f"steps {u['total_seconds']:.2f}s ({u['factorizations']} factorisations, "
+                  f"{u['solves']} solves, load {u['load']:.1f}): speed-up "
+                  f"{row['shift_speedup_total']:.3f}; to the common roundness flow/cMCF "
+                  f"{row['time_ratio_flow_over_cmcf']} (unshifted "
+                  f"{u['time_ratio_flow_over_cmcf']})", flush=True)
         if "time_ratio_to_round" in row:
             print(f"    time to round flow/cMCF {row['time_ratio_to_round']:.3g}", flush=True)
         if "profile_step" in row:

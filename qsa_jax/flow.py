@@ -48,7 +48,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import linalg
 from . import quaternion as quat
+from ._eigen_tangent import face_residual
 from ._options import Progress, progress_callback
 from .fit import fit_curvature_potential
 from .geometry import (
@@ -394,9 +396,58 @@ def _free_mask(mesh: Mesh, fixed):
     return jnp.asarray(~fixed, dtype=jnp.float64)
 
 
+@jax.jit
+def _rayleigh_quotient(mesh: Mesh, rho, lam):
+    """``λᵀE(ρ)λ / λᵀM_Vλ`` on ``mesh``: with ``E = A†M_F A`` (Eq. 4.5), ``λᵀEλ = Σ_t A_t |(Aλ)_t|²``,
+    an upper bound of the smallest eigenvalue of ``E λ = γ M_V λ`` for any λ."""
+    r = face_residual(mesh, lam, rho)
+    return jnp.sum(face_areas(mesh) * jnp.sum(r**2, axis=1)) / jnp.sum(
+        vertex_areas(mesh) * jnp.sum(lam**2, axis=1))
+
+
+class _ShiftPredictor:
+    """The spectral shift of a flow step's eigensolve, predicted from the previous solve.
+
+    The previous eigenvector's Rayleigh quotient θ on the new mesh and ρ bounds the new γ
+    from above; the ratio γ/θ of the previous solve (at the same τ) calibrates it from below:
+    σ = (1 − margin) (γ/θ)_prev θ, and the eigensolve factors ``E − σ M_V``
+    (``spin_transform(..., shift=−σ)``). Measured along flows the ratio rises as the steps
+    settle, so the previous one lies below the next (docs/flow.md). A τ that changed (a
+    rejection or growth) starts over: one solve with the default shift, one to calibrate. If σ
+    lands above γ the eigensolver falls back to the default shift (one failed factorisation)
+    and the margin doubles.
+    """
+
+    def __init__(self, margin: float = 0.05):
+        self.margin = margin
+        self.lam = None  # eigenvector of the last solve, with its τ
+        self.tau = None
+        self.ratio = None  # γ/θ of the last solve, with its τ
+        self.ratio_tau = None
+        self.theta = None
+
+    def shift(self, mesh: Mesh, rho, tau: float):
+        """``−σ`` for the solve at (mesh, ρ, τ), or None (the default shift)."""
+        self.theta = None
+        if self.lam is None or self.tau != tau:
+            return None
+        self.theta = float(_rayleigh_quotient(mesh, rho, self.lam))
+        if self.ratio is None or self.ratio_tau != tau or not np.isfinite(self.theta):
+            return None
+        return -(1.0 - self.margin) * min(self.ratio, 1.0) * self.theta
+
+    def update(self, out: SpinResult, tau: float, fallback: bool) -> None:
+        """Record the solve's eigenpair (and the calibration γ/θ, if θ was computed)."""
+        if fallback:
+            self.margin = min(2 * self.margin, 0.5)
+        if self.theta is not None and self.theta > 0:
+            self.ratio, self.ratio_tau = float(out.eigenvalue) / self.theta, tau
+        self.lam, self.tau = out.lam, tau
+
+
 def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, preserve, fixed,
                     min_angle, tau_min, tau_max, growth, max_residual, eigen_tol, progress, backend,
-                    what, closing_steps=2, max_area_ratio=1e15):
+                    what, closing_steps=2, max_area_ratio=1e15, predict_shift=True):
     tau_max = tau if tau_max is None else tau_max
     _check_options(tau, max_steps, tol, preserve, tau_min, tau_max)
     require_surface(mesh, what)
@@ -427,6 +478,10 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
                 residual=[], period=[], dist=[(0.0, 0.0, 0.0)], min_angle=[angle0], seconds=[0.0],
                 area_ratio=[_area_ratio(mesh)])
     history, current, rejected = [], mesh, 0
+    # each step's eigensolve is a cold one on a new mesh: shift it below a predicted γ instead
+    # (host back ends: there a shift above γ falls back to the default instead of failing)
+    predictor = _ShiftPredictor() if predict_shift and linalg.get_backend(backend).on_host \
+        else None
 
     def done():
         if (tol is not None and h0 is _zero and w_min is not None
@@ -444,8 +499,12 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
             rho = _closing_projection(current, -tau * (H - h0(current)), free, constraints,
                                       closing_steps)
             try:
+                shift = None if predictor is None else predictor.shift(current, rho, tau)
+                fallbacks = linalg.counters()["shift_fallbacks"]
                 out = spin_transform(current, rho, normalize="none", placement="area",
-                                     backend=backend, tol=eigen_tol, max_steps=1000)
+                                     backend=backend, tol=eigen_tol, max_steps=1000, shift=shift)
+                if predictor is not None:
+                    predictor.update(out, tau, linalg.counters()["shift_fallbacks"] > fallbacks)
                 problem = None if np.all(np.isfinite(np.asarray(out.vertices))) else \
                     "non-finite vertices"
             except (ConvergenceError, FactorizationError, ValueError, RuntimeError) as err:
