@@ -418,7 +418,7 @@ class _ShiftPredictor:
     and the margin doubles.
     """
 
-    def __init__(self, margin: float = 0.02):
+    def __init__(self, margin: float = 0.05):
         self.margin = margin
         self.lam = None  # eigenvector of the last solve, with its τ
         self.tau = None

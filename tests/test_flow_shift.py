@@ -74,7 +74,7 @@ def test_a_prediction_above_the_eigenvalue_falls_back_and_widens_the_margin():
     rho = -0.5 * mean_curvature(mesh)
     exact = spin_transform(mesh, rho, normalize="none")
     predictor = _ShiftPredictor()
-    # a stale eigenvector with a calibration of 1: σ = 0.98 θ, far above γ
+    # a stale eigenvector with a calibration of 1: σ = 0.95 θ, far above γ
     predictor.lam = exact.lam + 0.2 * np.random.default_rng(0).standard_normal(exact.lam.shape)
     predictor.tau, predictor.ratio, predictor.ratio_tau = 1.0, 1.0, 1.0
     shift = predictor.shift(mesh, rho, 1.0)
@@ -83,7 +83,7 @@ def test_a_prediction_above_the_eigenvalue_falls_back_and_widens_the_margin():
     out = spin_transform(mesh, rho, normalize="none", shift=shift, warm_start=False)
     fallback = linalg.counters()["shift_fallbacks"] > before
     predictor.update(out, 1.0, fallback)
-    assert fallback and predictor.margin == 0.04
+    assert fallback and predictor.margin == 0.1
     assert abs(float(out.eigenvalue) / float(exact.eigenvalue) - 1) <= 1e-9
     # the next prediction on the same problem, calibrated by this solve, lies below γ
     assert 0 < float(exact.eigenvalue) + predictor.shift(mesh, rho, 1.0)
