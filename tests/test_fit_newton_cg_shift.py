@@ -10,7 +10,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
 
 from qsa_jax import Mesh, linalg, spin_transform
 from qsa_jax._fit_newton_cg import ReducedGaussNewton, _options, reduced_gauss_newton
@@ -18,19 +17,7 @@ from qsa_jax.aiap import _trial_shift
 from qsa_jax.fit import _pairs_residual, _TrueObjective, half_density_potential
 
 from test_fit import _smooth_rho
-from test_fit_newton_cg import OPTIONS, _pairs
-
-
-@pytest.fixture(scope="module")
-def ico():
-    s = trimesh.creation.icosphere(2)
-    return Mesh(s.vertices, s.faces)
-
-
-@pytest.fixture(scope="module")
-def crane_target(ico):
-    rho = _smooth_rho(ico, 2.0)
-    return np.asarray(spin_transform(ico, rho, generalized=False, normalize="none").vertices)
+from test_fit_newton_cg import OPTIONS, _pairs, crane_target, ico  # noqa: F401 (fixtures)
 
 
 def _state(source, target, spin_options, shift=None, rho=None):
