@@ -16,7 +16,6 @@ from qsa_jax._fit_newton_cg import ReducedGaussNewton, _options, reduced_gauss_n
 from qsa_jax.aiap import _trial_shift
 from qsa_jax.fit import _pairs_residual, _TrueObjective, half_density_potential
 
-from test_fit import _smooth_rho
 from test_fit_newton_cg import OPTIONS, _pairs, crane_target, ico  # noqa: F401 (fixtures)
 
 
