@@ -235,8 +235,8 @@ def run_unreachable(cases, budget, max_steps, solvers, compare_shift=False,
         rows = []
         runs = [(key, False) for key in solvers]
         if compare_shift:  # each newton_cg row also without the shifted trials, right after it
-            runs = [r for key in solvers for r in ([(key, False), (key, True)]
-                                                    if key.startswith("newton_cg") else [(key, False)])]
+            runs = [r for key in solvers for r in (
+                [(key, False), (key, True)] if key.startswith("newton_cg") else [(key, False)])]
         for key, unshifted in runs:
             label, options = UNREACHABLE_ROWS[key]
             label += ", unshifted trials" if unshifted else ""
@@ -405,7 +405,8 @@ def main():
     p.add_argument("--other-faces", action="store_true",
                    help="correspondence-free cases (spot_remesh, spot_cloud, ico_blub)")
     p.add_argument("--baseline-steps", type=int, default=60, help="BFGS steps (--other-faces)")
-    p.add_argument("--results", help="JSON file name in benchmarks/results/ (--other-faces, --unreachable)")
+    p.add_argument("--results",
+                   help="JSON file name in benchmarks/results/ (--other-faces, --unreachable)")
     args = p.parse_args()
     if args.other_faces:
         cases = [c for c in args.cases if c in OTHER_FACES] or list(OTHER_FACES)

@@ -256,8 +256,9 @@ def main():
                       f"{r['min_angle_after']:.2f} W/4pi-1 {r['w_excess']:.3g}"), flush=True)
         if "flow_unshifted" in row:
             u = row["flow_unshifted"]
-            print(f"    flow {fl['steps']} steps {fl['total_seconds']:.2f}s ({fl['factorizations']} "
-                  f"factorisations, {fl['solves']} solves, {fl['shift_fallbacks']} shift "
+            print(f"    flow {fl['steps']} steps {fl['total_seconds']:.2f}s "
+                  f"({fl['factorizations']} factorisations, {fl['solves']} solves, "
+                  f"{fl['shift_fallbacks']} shift "
                   f"fallbacks, load {fl['load']:.1f}); without the predicted shifts {u['steps']} "
                   f"steps {u['total_seconds']:.2f}s ({u['factorizations']} factorisations, "
                   f"{u['solves']} solves, load {u['load']:.1f}): speed-up "

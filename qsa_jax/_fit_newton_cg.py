@@ -23,8 +23,8 @@ objective (:func:`qsa_jax._newton.backtrack`), and the fit stops when ``‖∇f�
 linearised eigenvalue ``γ + δγ``, ``δγ = λᵀ B N δ`` (``spin_transform(..., shift=−σ)``, σ as in
 AIAP's ``newton_cg``, :func:`qsa_jax.aiap._trial_shift`), so it converges in a few solves, and
 the accepted trial's factor of ``E − σm`` is the next step's ``K`` when ``0 < γ′ − σ ≤ 10⁻²γ′``
-(:class:`~qsa_jax._eigen_tangent.EigenTangent`'s ``shift=``). Derivation and measurements: ``docs/numerics.md``
-("Unreachable targets").
+(:class:`~qsa_jax._eigen_tangent.EigenTangent`'s ``shift=``). Derivation and measurements:
+``docs/numerics.md`` ("Unreachable targets").
 """
 from __future__ import annotations
 

@@ -273,8 +273,8 @@ def _poisson(mesh, rhs, backend):
                                   backend=backend)
 
 
-def _pipeline(mesh, rho, shift, *, rho_on, normalize, generalized, placement, tol, max_steps, backend,
-              warm_start, stage=lambda name, f: f):
+def _pipeline(mesh, rho, shift, *, rho_on, normalize, generalized, placement, tol, max_steps,
+              backend, warm_start, stage=lambda name, f: f):
     """The spin transformation; ``stage(name, f)`` may wrap each stage (for timing)."""
     rho, values = stage("assemble", _assemble)(mesh, rho, rho_on, normalize)
     lam, gamma, info = stage("eigen", _eigen)(mesh, values, generalized, tol, max_steps, backend,
@@ -363,10 +363,10 @@ def spin_transform(
         E is positive semidefinite. Pass ``τ = −σ`` with σ a prediction of the smallest
         eigenvalue γ from below (e.g. a nearby problem's γ, slightly reduced): shift-invert
         Lanczos gains a factor ``(γ − σ)/(γ₂ − σ)`` per solve, so it converges in a few solves.
-        A run-time value (traced under ``jit``; a new value does not recompile). If
-        ``E + τ m`` is not positive definite (σ above γ), the default shift is used instead, at
-        the cost of the failed factorisation (counted in
-        ``linalg.counters()["shift_fallbacks"]``). The result and its derivatives do not depend
+        A run-time value (traced under ``jit``; a new value does not recompile). On the host
+        back ends, if ``E + τ m`` is not positive definite (σ above γ), the default shift is
+        used instead, at the cost of the failed factorisation (counted in
+        ``linalg.counters()["shift_fallbacks"]``); with ``backend="jax"`` keep σ below γ. The result and its derivatives do not depend
         on the shift beyond ``tol``.
     progress : None, True or callable ``(Progress)``, optional
         If given, the stages run one after another (not as one compiled program) and each
