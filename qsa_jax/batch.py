@@ -17,7 +17,9 @@ Jobs
 ``fit``        :func:`qsa_jax.fit_curvature_potential` on pairs (source, target).
 ``aiap``       :func:`qsa_jax.isometric.aiap_spin_transform` with ρ as for ``spin``, or on
                pairs with ρ the half-density difference to the target pose (Eq. 3.6).
-``encode``     ``qsa_jax.flow.encode(mesh)`` (the shape-space encoding); the job raises
+``encode``     ``qsa_jax.flow.encode(mesh, solver=...)`` (the shape-space encoding; option
+               ``solver``: "exact", or "fixed" for the fit on the flowed sphere, which does
+               not stall on real meshes but does not reproduce them exactly); the job raises
                :class:`BatchError` when the installed library has no ``qsa_jax.flow.encode``.
 
 Nothing is lost
@@ -88,7 +90,7 @@ JOBS: dict[str, dict] = {
              "max_steps": 200},
     "fit": {"solver": "newton_cg", "max_steps": 30, "smoothness": 0.0},
     "aiap": {"weight": None, "formulation": "potential", "solver": None, "max_steps": None},
-    "encode": {},
+    "encode": {"solver": "exact"},
 }
 _RHO_JOBS = ("spin", "aiap")
 
@@ -319,13 +321,15 @@ def _job_options(job: str, options: dict | None) -> dict:
             _positive_int(merged[key], f"spectrum option {key}")
     from .aiap import _SOLVERS  # the solver lists live with the solvers
     from .fit import _SOLVERS as _FIT_SOLVERS
+    from .flow import _ENCODE_SOLVERS
 
     _AIAP_SOLVERS = tuple(dict.fromkeys(s for names in _SOLVERS.values() for s in names))
     choices = {"spin": {"rho_on": ("vertex", "face"), "normalize": ("mean", "project", "none"),
                         "placement": ("area", "unit_radius", "none")},
                "fit": {"solver": _FIT_SOLVERS},
                "aiap": {"formulation": ("potential", "sphere"),
-                        "solver": (None,) + _AIAP_SOLVERS}}.get(job, {})
+                        "solver": (None,) + _AIAP_SOLVERS},
+               "encode": {"solver": _ENCODE_SOLVERS}}.get(job, {})
     for key, allowed in choices.items():
         if merged[key] not in allowed:
             raise BatchError(f"{job} option {key} must be one of {', '.join(map(str, allowed))}, "
@@ -617,7 +621,7 @@ def _fields(result) -> dict:
 def _job_encode(task, o):
     mesh = _load(task.inputs[0])
     arrays, numbers = {}, {"V": mesh.n_vertices}
-    for name, value in _fields(_encode_function()(mesh)).items():
+    for name, value in _fields(_encode_function()(mesh, solver=o["solver"])).items():
         if isinstance(value, (bool, int, float, str, np.generic)) or np.ndim(value) == 0:
             try:
                 numbers[name] = value if isinstance(value, (bool, str)) else float(value)

@@ -313,6 +313,8 @@ def test_cli_batch_and_errors(cluster, tmp_path, capsys):
                         (["spectrum", str(folder), "--option", "kk=3"], "no option kk"),
                         (["fit", str(folder)], "pairs"),
                         (["encode", str(folder), "--option", "steps=3"], "no option steps"),
+                        (["encode", str(folder), "--option", "solver=nope"],
+                         "encode option solver must be one of exact, fixed"),
                         (["info", str(folder), "--out", str(folder)], "holds input files"),
                         (["info", str(folder), "--workers", "2", "--scheduler",
                           cl.scheduler_address], "not both")]:
