@@ -196,6 +196,17 @@ class EigenTangent:
         return -(self.B.T @ self.k(np.asarray(w).reshape(self.V, 4)).ravel())
 
 
+def trial_shift(gamma: float, dgamma: float) -> float:
+    """``−σ`` for a trial eigensolve at ρ + δρ: σ below the linearised eigenvalue ``γ + δγ``
+    by half the predicted change (the neglected second-order term is smaller where the model
+    is trusted) and by at least 10⁻³ of it. Shift-invert then gains a factor
+    ``(γ′ − σ)/(γ₂′ − σ)`` a solve, and if ``0 < γ′ − σ ≤ 10⁻²γ′`` the trial's factor serves the
+    next :class:`EigenTangent`; a σ above the new γ′ is caught by the eigensolver (default
+    shift). Used by AIAP's and the fit's ``newton_cg`` trials."""
+    predicted = gamma + dgamma
+    return -(predicted - max(0.5 * abs(dgamma), 1e-3 * abs(predicted)))
+
+
 class CGResult(NamedTuple):
     x: np.ndarray
     steps: int

@@ -20,9 +20,9 @@ exact gradient of the true objective by autodiff through :func:`qsa_jax.spin_tra
 trial is an exact spin transformation accepted by the backtracking line search on the true
 objective (:func:`qsa_jax._newton.backtrack`), and the fit stops when ``‖∇f‖`` has fallen to
 ``gradient_tol`` of its start. Each trial's eigensolve is shift-inverted just below the
-linearised eigenvalue ``γ + δγ``, ``δγ = λᵀ B N δ`` (``spin_transform(..., shift=−σ)``, σ as in
-AIAP's ``newton_cg``, :func:`qsa_jax.aiap._trial_shift`), so it converges in a few solves, and
-the accepted trial's factor of ``E − σm`` is the next step's ``K`` when ``0 < γ′ − σ ≤ 10⁻²γ′``
+linearised eigenvalue ``γ + δγ``, ``δγ = λᵀ B N δ`` (``spin_transform(..., shift=−σ)``, σ
+as in AIAP's ``newton_cg``: :func:`qsa_jax._eigen_tangent.trial_shift`), so it converges in a
+few solves, and the accepted trial's factor of ``E − σm`` is the next step's ``K`` when ``0 < γ′ − σ ≤ 10⁻²γ′``
 (:class:`~qsa_jax._eigen_tangent.EigenTangent`'s ``shift=``). Derivation and measurements:
 ``docs/numerics.md`` ("Unreachable targets").
 """
@@ -36,8 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from ._eigen_tangent import EigenTangent, rho_jacobian, truncated_cg
-from .aiap import _trial_shift
+from ._eigen_tangent import EigenTangent, rho_jacobian, trial_shift, truncated_cg
 from ._newton import backtrack, trust_update
 from .dirac import spin_matrix_blocks
 from .fit import _AlignedOutcome, _pairs_residual, _Pairs, _TrueObjective
@@ -209,7 +208,7 @@ def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
             dgamma = system.dgamma(delta) if shifted_trials else None
             alpha, candidate, _ = backtrack(
                 lambda a: project(state["rho"] + a * jnp.asarray(delta), None if dgamma is None
-                                  else _trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
+                                  else trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
             if candidate["f"] < state["f"]:
                 trial = candidate
                 break

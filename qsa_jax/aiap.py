@@ -95,8 +95,9 @@ from ._eigen_tangent import (
     diagonal_entries as _diagonal_entries,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
-    truncated_cg,
     rho_jacobian,
+    trial_shift,
+    truncated_cg,
 )
 from ._sparse_jacobian import VertexLocalJacobian
 from ._options import Progress, progress_callback, renamed
@@ -991,15 +992,6 @@ class _GaussNewtonSystem:
         return self.jtv(m * self._centre(self.jv(v))) / m.sum() + self.c * m * (pv + mu * v)
 
 
-def _trial_shift(gamma: float, dgamma: float) -> float:
-    """``−σ`` for a trial eigensolve: σ below the linearised eigenvalue ``γ + δγ`` by half the
-    predicted change (the neglected second-order term is smaller where the model is trusted)
-    and by at least 10⁻³ of it. Shift-invert then gains a factor ``(γ′ − σ)/(γ₂′ − σ)`` a
-    solve; a σ above the new γ′ is caught by the eigensolver (default shift)."""
-    predicted = gamma + dgamma
-    return -(predicted - max(0.5 * abs(dgamma), 1e-3 * abs(predicted)))
-
-
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
                                progress):
     """Levenberg–Marquardt on (P) in ρ′ alone: each step a truncated (Steihaug–Toint) CG on the
@@ -1055,7 +1047,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         alpha, trial, tries = backtrack(
             lambda a: evaluate(state["rho"] + a * jnp.asarray(delta),
                                jnp.asarray(system.lam + a * lam_step),
-                               _trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
+                               trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
         evaluations += tries
         if not trial["f"] < state["f"]:
             reason, steps = "line_search", steps - 1

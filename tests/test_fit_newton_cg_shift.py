@@ -13,7 +13,7 @@ import pytest
 
 from qsa_jax import Mesh, linalg, spin_transform
 from qsa_jax._fit_newton_cg import ReducedGaussNewton, _options, reduced_gauss_newton
-from qsa_jax.aiap import _trial_shift
+from qsa_jax._eigen_tangent import trial_shift
 from qsa_jax.fit import _pairs_residual, _TrueObjective, half_density_potential
 
 from test_fit_newton_cg import OPTIONS, _pairs, crane_target, ico  # noqa: F401 (fixtures)
@@ -52,7 +52,7 @@ def test_trial_below_the_linearised_eigenvalue_converges_in_fewer_solves_and_its
     delta = -gradient / np.linalg.norm(gradient)
     delta *= 5e-3 * float(state["gamma"]) / abs(system.dgamma(delta))
     trial_rho = np.asarray(state["rho"]) + delta
-    shift = _trial_shift(float(state["gamma"]), system.dgamma(delta))
+    shift = trial_shift(float(state["gamma"]), system.dgamma(delta))
     cold = spin_transform(ico, trial_rho, warm_start=False)
     before = linalg.counters()
     shifted = spin_transform(ico, trial_rho, warm_start=False, shift=shift)
