@@ -39,7 +39,7 @@ from .dirac import spin_matrix_blocks
 from .geometry import apply_cotan_laplacian, procrustes_align, vertex_areas
 from .linalg import ConvergenceError
 from .mesh import Mesh
-from .spin import poisson_rhs, spin_transform, transform_edges
+from .spin import poisson_rhs, scale_to_poisson_target, spin_transform, transform_edges
 
 # per-vertex unknowns, vertex-major: two tangential coordinates of the sphere point, ρ, λ (4)
 _WIDTH = 7
@@ -136,9 +136,7 @@ class SphereSolve:
         mass = vertex_areas(mesh)
         self.root = jnp.sqrt(mass)[:, None]
         rhs = apply_cotan_laplacian(mesh, self.target)
-        lam = jnp.asarray(self.lam)
-        b = poisson_rhs(mesh, transform_edges(mesh, lam))
-        self.lam = np.asarray(lam * jnp.sqrt(jnp.abs(jnp.vdot(b, rhs)) / jnp.vdot(b, b)))
+        self.lam = np.asarray(scale_to_poisson_target(mesh, jnp.asarray(self.lam), rhs))
         t = self.topology
         diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
         e_diag = spin_matrix_blocks(mesh, jnp.asarray(self.rho))[diagonal, 0]  # real: Hermitian

@@ -64,7 +64,8 @@ from .geometry import (
 from ._newton import DampedNormalEquations, backtrack, constrained_gauss_newton, spin_eigen_defect
 from ._sparse_jacobian import VertexLocalJacobian
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
-from .spin import CONVENTIONS, poisson_rhs, spin_transform, transform_edges
+from .spin import (CONVENTIONS, poisson_rhs, scale_to_poisson_target, spin_transform,
+                   transform_edges)
 
 __all__ = [
     "FitResult",
@@ -738,12 +739,7 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
     eqs = _SpinEquations(source, rho_on, generalized)
     aligned, _ = procrustes_align(jnp.asarray(target_vertices), start.vertices, eqs.mass)
     rhs_target = apply_cotan_laplacian(source, aligned)
-    b = poisson_rhs(source, transform_edges(source, start.lam))
-    # λ ↦ sλ scales b by s²: s² by least squares, unless b points away from the target (then
-    # no s² > 0 fits, and the norms are matched instead of taking the root of a negative)
-    s2 = jnp.vdot(b, rhs_target) / jnp.vdot(b, b)
-    s2 = jnp.where(s2 > 0, s2, jnp.linalg.norm(rhs_target) / jnp.linalg.norm(b))
-    lam = start.lam * jnp.sqrt(s2)
+    lam = scale_to_poisson_target(source, start.lam, rhs_target)
     scales = eqs.scales(start.rho, lam, rhs_target)
     V, n_rho = source.n_vertices, start.rho.shape[0]
     rows = _normalization_rows(source, rho_on, spin_options.get("normalize") or preset["normalize"])
@@ -917,8 +913,7 @@ def _sparse_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
         res = spin_transform(source, rho, **spin_options)
         x = res.vertices
         rhs = apply_cotan_laplacian(source, x)
-        b = poisson_rhs(source, transform_edges(source, res.lam))
-        lam = res.lam * jnp.sqrt(jnp.vdot(b, rhs) / jnp.vdot(b, b))  # C x = b(λ) exactly
+        lam = scale_to_poisson_target(source, res.lam, rhs)  # C x = b(λ) exactly
         r, similarity = _pairs_residual(x, pairs)
         value = 0.5 * float(jnp.sum(r**2)) + 0.5 * float(np.sum((G @ np.asarray(res.rho))**2))
         return dict(rho=res.rho, lam=lam, gamma=res.eigenvalue, x=x, rhs=rhs, r=r,

@@ -222,6 +222,19 @@ def poisson_rhs(mesh: Mesh, new_edges: Float[Array, "E 3"]) -> Float[Array, "V 3
     return b + jax.ops.segment_sum(weighted, t.edges[:, 1], num_segments=t.n_vertices)
 
 
+def scale_to_poisson_target(mesh: Mesh, lam: Float[Array, "V 4"],
+                            target_rhs: Float[Array, "V 3"]) -> Float[Array, "V 4"]:
+    """λ scaled so that its Poisson right-hand side ``b(λ)`` (Eqs. 4.6–4.7) best matches
+    ``target_rhs`` (``C`` times the target's positions): ``λ ↦ sλ`` scales b by s², so
+    ``s² = ⟨b, r⟩/⟨b, b⟩`` by least squares; where b points away from r (no s² > 0 fits) the
+    norms are matched instead. The start of the Newton solves on ``(ρ, λ, ...)`` of the fit
+    and of the exact encoding."""
+    b = poisson_rhs(mesh, transform_edges(mesh, lam))
+    s2 = jnp.vdot(b, target_rhs) / jnp.vdot(b, b)
+    s2 = jnp.where(s2 > 0, s2, jnp.linalg.norm(target_rhs) / jnp.linalg.norm(b))
+    return lam * jnp.sqrt(s2)
+
+
 def _poisson_residual(mesh: Mesh, positions, new_edges):
     e = mesh.topology.edges
     # |w|: a negative cotangent weight (obtuse needles) would make the sum negative and its
