@@ -19,7 +19,9 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    ``LA×``: its factorisations and solves priced by a factorisation and a back-substitution
    of the same mesh's E timed in the same run (medians of 7), over the plain spin's.
 2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
-   against one solve of the default solver.
+   against cold solves at each of its weights, 3 times (pairs: sweep, then the cold solves,
+   each pair with its own ρ perturbation): wall and linear-algebra ratios to the cold solve at
+   w = 10 and to the mean cold solve, and each weight's objective over its cold solve's.
 3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2, and
    (3 frames) on the TOSCA cat pair (27.9k vertices, 2 holes: natural boundary conditions),
    against linear vertex interpolation: edge distortion along the path, distance to the pose
@@ -217,8 +219,8 @@ def main(argv=None):
         report.update({k: old[k] for k in ("wolf0->wolf1", "tradeoff", "load_average_start")})
         report["resumed"] = {"load_average": os.getloadavg(), "plain_spin_seconds": t_plain}
     else:
-        one = solver_section(report, wolf, rho, plain, t_plain)
-        tradeoff_section(report, wolf, rho, one, t_plain)
+        solver_section(report, wolf, rho, plain, t_plain)
+        tradeoff_section(report, wolf, rho, t_plain)
     paths_section(report, wolf)
     if not args.quick:
         armadillo_section(report, args.armadillo_steps)
@@ -241,27 +243,52 @@ def solver_section(report, wolf, rho, plain, t_plain):
                               "rows": rows}
     show(f"wolf0 → wolf1 (V={wolf[0].n_vertices}), plain spin {t_plain:.3f}s", rows)
     save(report)
-    return {r["solver"]: r for r in rows}["newton_cg"]  # the default solver
+    return rows
 
 
-def tradeoff_section(report, wolf, rho, one, t_plain):
+def tradeoff_section(report, wolf, rho, t_plain, pairs=3):
+    """The sweep over 5 weights against cold solves in the same run: ``pairs`` times, with ρ
+    perturbed by 1e-9·k (no cached eigensolve), the sweep and then a cold solve at each of its
+    weights. Ratios per pair (one machine speed each), and their medians: against the cold
+    solve at w = 10 (the default) and against the mean cold solve of the five weights."""
     weights = [3.0, 5.0, 10.0, 20.0, 30.0]
-    curve, total, factorizations, columns = counted(
-        lambda: aiap_tradeoff(wolf[0], rho, weights, target=wolf[1]))
-    la = (work_ratio(factorizations, columns)
-          / work_ratio(one["factorizations"], one["solve_columns"]))
-    one = one["seconds"]
-    report["tradeoff"] = {**curve.to_dict(), "total_seconds": total,
-                          "factorizations": factorizations, "solve_columns": columns,
-                          "one_solve_seconds": one, "times_one_solve": total / one,
-                          "linear_algebra_times_one_solve": la,
-                          "times_plain_spin": total / t_plain}
-    print(f"\ntrade-off over w = {weights} (default solver, warm-started): {total:.1f}s = "
-          f"{total / one:.2f}× one solve ({one:.1f}s; linear algebra {la:.2f}×); steps "
-          f"{curve.steps.tolist()}; edge "
-          f"{np.round(curve.edge_distortion, 4).tolist()}; rms→pose "
-          f"{np.round(curve.target_distance, 4).tolist()}")
-
+    runs = []
+    for k in range(pairs):
+        r = np.asarray(rho) * (1 + 1e-9 * (k + 11))
+        sweep = counted(lambda: aiap_tradeoff(wolf[0], r, weights, target=wolf[1]))
+        cold = [counted(lambda w=w: aiap_spin_transform(wolf[0], r, weight=w)) for w in weights]
+        runs.append((sweep, cold))
+    curve, total, factorizations, columns = runs[0][0]
+    cold = runs[0][1]
+    at10 = weights.index(10.0)
+    by_pair = [s[1] / c[at10][1] for s, c in runs]
+    by_mean = [s[1] / np.mean([x[1] for x in c]) for s, c in runs]
+    la = work_ratio(factorizations, columns) / work_ratio(cold[at10][2], cold[at10][3])
+    la_mean = work_ratio(factorizations, columns) / np.mean([work_ratio(x[2], x[3]) for x in cold])
+    cold_objective = np.array([x[0].objective for x in cold])
+    cold_distance = np.array([distance(x[0].vertices, wolf[1]) for x in cold])
+    report["tradeoff"] = {
+        **curve.to_dict(), "total_seconds": total, "factorizations": factorizations,
+        "solve_columns": columns, "pairs": pairs,
+        "times_cold_w10_per_pair": by_pair, "times_cold_w10": float(np.median(by_pair)),
+        "times_mean_cold_per_pair": by_mean, "times_mean_cold": float(np.median(by_mean)),
+        "linear_algebra_times_cold_w10": la, "linear_algebra_times_mean_cold": la_mean,
+        "cold_seconds": [x[1] for x in cold], "cold_steps": [x[0].steps for x in cold],
+        "cold_factorizations": [x[2] for x in cold], "cold_solve_columns": [x[3] for x in cold],
+        "cold_objective": cold_objective.tolist(), "cold_rms_to_pose": cold_distance.tolist(),
+        "objective_over_cold": (np.array([x.objective for x in curve.results])
+                                / cold_objective).tolist(),
+        "times_plain_spin": total / t_plain}
+    print(f"\ntrade-off over w = {weights} (default solver, warm-started), {pairs} pairs with "
+          f"cold solves at each weight: sweep {total:.1f}s; × the cold solve at w = 10 "
+          f"{np.round(by_pair, 2).tolist()} (median {np.median(by_pair):.2f}×; linear algebra "
+          f"{la:.2f}×); × the mean cold solve {np.round(by_mean, 2).tolist()} (median "
+          f"{np.median(by_mean):.2f}×; linear algebra {la_mean:.2f}×)")
+    print(f"  steps {curve.steps.tolist()} (cold {[x[0].steps for x in cold]}); factorisations "
+          f"{factorizations}, solves {columns} (cold w = 10: {cold[at10][2]}, {cold[at10][3]})")
+    print(f"  objective / cold {np.round(report['tradeoff']['objective_over_cold'], 5).tolist()}; "
+          f"edge {np.round(curve.edge_distortion, 4).tolist()}; rms→pose "
+          f"{np.round(curve.target_distance, 4).tolist()} (cold {np.round(cold_distance, 4).tolist()})")
     save(report)
 
 

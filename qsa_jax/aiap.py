@@ -424,6 +424,8 @@ class AIAPResult(eqx.Module):
     seconds : wall time of the optimisation.
     spin_vertices : "potential" only: the exact spin transformation by ρ′ (before the final
         vertex-wise normalisation of λ).
+    shift : "newton_cg" only: ``−σ`` of the last eigensolve, whose factor of ``E(ρ′) − σM_V``
+        a solve started from this result (``init=``) reuses.
     """
 
     vertices: np.ndarray
@@ -444,6 +446,7 @@ class AIAPResult(eqx.Module):
     history: list
     seconds: float
     spin_vertices: np.ndarray | None = eqx.field(repr=False, default=None)
+    shift: float | None = eqx.field(repr=False, default=None)
     topology: object = eqx.field(repr=False, default=None, static=True)
 
     @property
@@ -493,6 +496,10 @@ _CG_TOL = 0.03
 # eigensolver tolerance of "newton_cg"'s trials (relative residual, as spin_transform's tol;
 # 1e-10 took 11 % more solves on the wolf for the same optimum to 7 digits)
 _EIGEN_TOL = 1e-8
+# "newton_cg" is in its local phase where a step's predicted decrease is below this fraction of
+# the objective: there it adds the exact curvature along ρ′'s constant (docs/aiap.md). Farther
+# out that curvature shortens the steps: the constant direction flattens away from the optimum.
+_LOCAL = 0.1
 
 
 @linalg.error_boundary
@@ -560,7 +567,9 @@ def aiap_spin_transform(
         (the eigenvalue shift γ, footnote 24).
     init : "sphere": "naive" (the plain spin transformation's λ normalised vertex-wise,
         Sec. 7.1), "ones" (λ ≡ 1) or a (V, 4) array of λ. "potential": a (V,) starting ρ′
-        (any string: start from ρ′ = ρ).
+        (any string: start from ρ′ = ρ). Either: an :class:`AIAPResult` of this mesh, to
+        continue from its λ or ρ′ (``"newton_cg"`` then reuses its last factorisation, as
+        :func:`aiap_tradeoff` does between weights).
     tol : stop when the relative decrease of the objective falls below tol ("newton_cg" also
         when the model's predicted decrease does; "newton": once; L-BFGS: for two iterations).
         Default 1e-3 "newton_cg", 1e-6 "newton", 1e-7 "lbfgs", 1e-9 "sphere".
@@ -632,6 +641,13 @@ def aiap_spin_transform(
     mean_free = normalize == "mean"
     rho_t = normalize_rho(mesh, check_rho(mesh, rho_target), normalize=normalize)
     weight = float(weight)
+    start_shift = None
+    if isinstance(init, AIAPResult):  # continue a previous solve
+        if init.vertices.shape != mesh.vertices.shape:
+            raise ValueError(f"init is a result for {init.vertices.shape[0]} vertices, the mesh "
+                             f"has {mesh.n_vertices}")
+        start_shift = init.shift if init.solver == solver == "newton_cg" else None
+        init = init.lam if formulation == "sphere" else init.rho
     if formulation == "sphere":
         lam0 = _initial_lambda(mesh, init, rho_t)
         run = _solve_sphere(mesh, rho_t, lam0, weight, mean_free, float(tol), float(gtol),
@@ -652,7 +668,7 @@ def aiap_spin_transform(
                                  "solver='lbfgs' and 'newton'; 'newton_cg' runs its own "
                                  "eigensolves (tol 1e-10)")
             run = _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, float(tol),
-                                             int(max_steps), _CG_TOL, progress)
+                                             int(max_steps), _CG_TOL, progress, start_shift)
         elif solver == "newton":
             run = _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                           int(max_steps), float(eigen_weight), options, progress)
@@ -683,7 +699,7 @@ def aiap_spin_transform(
         evaluations=int(run["evaluations"]), converged=bool(run["converged"]),
         reason=run["reason"], metrics=metrics, history=run["history"],
         seconds=float(run["seconds"]), spin_vertices=run.get("spin_vertices"),
-        topology=mesh.topology)
+        shift=run.get("shift"), topology=mesh.topology)
 
 
 @jax.jit
@@ -961,6 +977,57 @@ class _GaussNewtonSystem:
         self.B = rho_jacobian(mesh, rho, lam)
         self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, self.mass, "newton_cg",
                                     shift=shift)
+        self.mesh, self.rho = mesh, jnp.asarray(rho)
+
+    def constant_curvature(self, u):
+        """Along ρ′'s constant ``e``: ``(δλ, J e, δγ, dropped)`` with ``dropped`` the term
+        ``Σ m (P u)(P u″)/Σm`` of the half curvature that Gauss–Newton leaves out.
+
+        Near an optimum it is most of that curvature when the misfit ignores constants
+        (``normalize="mean"``), so Gauss–Newton steps overshoot the constant.
+        ``u″ = ∂²log|λ|²/∂c²`` comes from ``λ″ = −K(E″λ + 2(E′ − γ′m)λ′)``, E being quadratic in
+        a constant (Eq. 4.5, ``E″ = 2R(1)†M_F R(1)``). Two back-substitutions.
+        """
+        m, e = self.mass, np.ones(self.V)
+        lam1 = self.dlam(e)
+        u1 = 2.0 * np.sum(self.lam * lam1, axis=1) / self.lam2  # J e
+        g1 = self.dgamma(e)
+        e1_lam1 = rho_jacobian(self.mesh, self.rho, lam1) @ e  # E′λ′
+        e2_lam = rho_jacobian(self.mesh, self.rho + 1.0, self.lam) @ e - self.B @ e  # E″λ
+        rhs = e2_lam + 2.0 * (e1_lam1 - g1 * np.repeat(m, 4) * lam1.ravel())
+        lam2 = -self.tangent.k(rhs.reshape(self.V, 4))
+        u2 = 2.0 * (np.sum(lam1**2, axis=1) + np.sum(self.lam * lam2, axis=1)) / self.lam2 - u1**2
+        pu = self._centre(np.asarray(u))
+        return lam1, u1, g1, float(m @ (pu * self._centre(u2))) / m.sum()
+
+    def along_constant(self, u, g, delta, curvature: float, mu: float):
+        """The step minimising the model with the exact curvature along ρ′'s constant ``e``
+        (:meth:`constant_curvature`) over ``span{δ, e}``: ``(step, its δλ, its δγ, predicted
+        decrease)``, or None where that model is not convex there. ``g`` is half the gradient
+        and ``curvature`` is ``δᵀ(H + μcM)δ``. Three back-substitutions.
+        """
+        lam1, u1, g1, dropped = self.constant_curvature(u)
+        if not dropped > 0:
+            return None
+        m, e = self.mass, np.ones(self.V)
+        sm = m.sum()
+        pu, pu1 = self._centre(np.asarray(u)), self._centre(u1)
+        # the model in (a, b) for the step aδ + be: Gauss–Newton's 2×2 block plus the dropped term
+        lam_delta = self.dlam(delta)
+        jd = 2.0 * np.sum(self.lam * lam_delta, axis=1) / self.lam2  # J δ
+        de = float(m @ (self._centre(jd) * pu1)) / sm
+        dc = float(m @ delta) / sm  # δ's constant part
+        damping = self.c * mu * np.array([[m @ delta**2, m @ delta], [m @ delta, sm]])
+        model = (np.array([[curvature - damping[0, 0], de], [de, float(m @ pu1**2) / sm]])
+                 + dropped * np.outer([dc, 1.0], [dc, 1.0]))
+        half_grad = np.array([float(g @ delta), float(m @ (pu1 * pu)) / sm])
+        damped = model + damping
+        if not (damped[0, 0] > 0 and np.linalg.det(damped) > 0):
+            return None
+        ab = np.linalg.solve(damped, -half_grad)
+        predicted = -(2.0 * half_grad @ ab + ab @ model @ ab)
+        return (ab[0] * delta + ab[1] * e, ab[0] * lam_delta + ab[1] * lam1,
+                ab[0] * self.dgamma(delta) + ab[1] * g1, float(predicted))
 
     def dlam(self, v):
         """``δλ = −K B v``."""
@@ -993,7 +1060,7 @@ class _GaussNewtonSystem:
 
 
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
-                               progress):
+                               progress, start_shift=None):
     """Levenberg–Marquardt on (P) in ρ′ alone: each step a truncated (Steihaug–Toint) CG on the
     Gauss–Newton system (Jacobian of log|λ|² by implicit differentiation), every trial an exact
     eigensolve started from the linearised eigenvector and shift-inverted just below the
@@ -1020,7 +1087,8 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
                     misfit=misfit, shift=shift)
 
-    state = evaluate(jnp.asarray(rho0), None)  # the eigensolver's own warm start, if any
+    # the eigensolver's own warm start, if any, and the factor of the solve this one continues
+    state = evaluate(jnp.asarray(rho0), None, start_shift)
     history = [(0, time.perf_counter() - start, state["f"])]
     if progress:
         progress(Progress("aiap", "step", step=0, seconds=history[-1][1], value=state["f"]))
@@ -1039,11 +1107,22 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         gd, md = float(g @ delta), float(c * mu * (mass @ delta**2))
         norm = float(np.sqrt(mass @ delta**2))
         predicted = -(2.0 * gd + cg.curvature - md)
-        if predicted <= tol * state["f"]:  # the model sees nothing left to gain
+        local = predicted < _LOCAL * state["f"]
+        better = (system.along_constant(state["u"], g, delta, cg.curvature, mu)
+                  if mean_free and local and predicted > tol * state["f"] else None)
+        lam_step, nothing_left = None, predicted
+        if better is not None:
+            # stop on the better model's prediction; take its step if inside the trust radius
+            nothing_left = better[3]
+            if np.sqrt(mass @ better[0]**2) <= radius:
+                delta, lam_step, dgamma, predicted = better
+                norm = float(np.sqrt(mass @ delta**2))
+        if nothing_left <= tol * state["f"]:  # the model sees nothing left to gain
             reason, steps = "energy", steps - 1
             break
-        lam_step = system.dlam(delta)
-        gamma, dgamma = float(state["gamma"]), system.dgamma(delta)
+        if lam_step is None:
+            lam_step, dgamma = system.dlam(delta), system.dgamma(delta)
+        gamma = float(state["gamma"])
         alpha, trial, tries = backtrack(
             lambda a: evaluate(state["rho"] + a * jnp.asarray(delta),
                                jnp.asarray(system.lam + a * lam_step),
@@ -1068,7 +1147,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
                 misfit=state["misfit"], iterations=steps, evaluations=evaluations,
                 converged=reason in ("energy", "line_search"), reason=reason, history=history,
                 seconds=time.perf_counter() - start, spin_vertices=np.asarray(spin_vertices),
-                cg_steps=cg_total)
+                cg_steps=cg_total, shift=state["shift"])
 
 
 def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_iter, mem,
@@ -1214,7 +1293,7 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
         res = aiap_spin_transform(mesh, rho_target, weight=float(w), init=init, **options)
         results[k] = res
         if warm_start:
-            init = res.lam if res.formulation == "sphere" else res.rho
+            init = res
         if progress:
             progress(Progress("aiap_tradeoff", "weight", step=k, seconds=res.seconds, value=float(w)))
     col = lambda key: np.array([r.metrics[key] for r in results])  # noqa: E731

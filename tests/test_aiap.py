@@ -563,6 +563,63 @@ def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
     assert model(short.x) <= model(0.5 * ref) + 1e-12 * abs(model(ref))
 
 
+def test_newton_cg_curvature_along_the_constant_matches_finite_differences(reduced):
+    """Along ρ′'s constant e, Gauss–Newton's half curvature plus the dropped term
+    (``along_constant``, from λ″ by Eq. 4.5) equals central second differences of Var log|λ|²
+    over exact eigensolves, where Gauss–Newton alone is short; and the returned step minimises
+    that model over span{δ, e}: the model's gradient there vanishes along δ and e, and its
+    predicted decrease is the model's value (Hessian products from ``hessian``, not the 2×2)."""
+    mesh, rho, u, dense_j, (values, lam, gamma), u_of = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    var = lambda r: m @ _centred(m, u_of(r))**2 / m.sum()  # noqa: E731
+    h = 1e-3
+    fd = (var(np.asarray(rho) + h) - 2 * var(np.asarray(rho)) + var(np.asarray(rho) - h)) / (2 * h * h)
+    c, mu = 2.0, 0.0
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, m, None, c, True)
+    e = np.ones(mesh.n_vertices)
+    gn = e @ system.hessian(e)  # JᵀMPJ/Σm along e: Π e = 0
+    rng = np.random.default_rng(6)
+    target = np.asarray(rho) + 0.3 * rng.standard_normal(mesh.n_vertices)
+    g = system.gradient(u, np.asarray(rho) - target)
+    delta = truncated_cg(lambda x: system.hessian(x, mu), -g, 1.0 / (c * m), 1e-10, 500)
+    step, lam_step, dgamma, predicted = system.along_constant(u, g, delta.x, delta.curvature, mu)
+    # the dropped term is recovered from the step's model: f(s) − GN(s) = dropped · s_c²
+    gn_value = 2 * g @ step + step @ system.hessian(step)
+    dc = m @ step / m.sum()
+    a, b = np.linalg.lstsq(np.stack([delta.x, e], 1), step, rcond=None)[0]
+    assert np.allclose(a * delta.x + b * e, step, atol=1e-12 * np.abs(step).max())
+    dropped = (-predicted - gn_value) / dc**2
+    print(f"half curvature along e: FD {fd:.6e}, Gauss–Newton {gn:.6e}, with the term {gn + dropped:.6e}")
+    np.testing.assert_allclose(gn + dropped, fd, rtol=1e-3)
+    assert gn < 0.9 * fd  # the term matters here
+    model = lambda s: 2 * g @ s + s @ system.hessian(s) + dropped * (m @ s / m.sum())**2  # noqa: E731
+    for d in (delta.x, e):
+        t = 1e-4 * np.sqrt((m @ step**2) / (m @ d**2))
+        assert abs(model(step + t * d) - model(step - t * d)) <= 1e-6 * abs(model(step))
+    np.testing.assert_allclose(lam_step, a * system.dlam(delta.x) + b * system.dlam(e), atol=1e-12)
+    np.testing.assert_allclose(dgamma, system.dgamma(step), rtol=1e-10)
+
+
+def test_newton_cg_continues_from_a_result(small):
+    """init=AIAPResult continues a solve where it stopped: the same objective, and its first
+    eigensolve needs no new factorisation (the result's factor of E − σM_V, σ below the
+    eigenvalue of a fresh cold eigensolve, is reused); a result for another mesh is refused."""
+    mesh, rho = small
+    first = aiap_spin_transform(mesh, rho, weight=3.0)
+    gamma = float(aiap._eigen_state(mesh, jnp.asarray(first.rho), geometry.vertex_areas(mesh),
+                                    jnp.zeros((mesh.n_vertices, 4)), np.nan)[2])
+    assert first.shift is not None and 0 < gamma + first.shift <= 1e-2 * gamma
+    linalg.reset_counters()
+    again = aiap_spin_transform(mesh, rho, weight=3.0, init=first, max_steps=0)
+    assert linalg.counters()["factorizations"] == 0
+    assert again.objective == pytest.approx(first.objective, rel=1e-7)
+    more = aiap_spin_transform(mesh, rho, weight=3.0, init=first)
+    assert more.objective <= first.objective
+    other = Mesh(*icosphere(1))
+    with pytest.raises(ValueError, match="vertices"):
+        aiap_spin_transform(other, np.zeros(other.n_vertices), init=first)
+
+
 def test_newton_cg_reuses_the_trial_factor(reduced):
     """The trial eigensolve's factor of E − σM_V (σ below γ by 10⁻³γ) serves the Jacobian: the
     same factor object (no new factorisation), and J v within the documented relative error
