@@ -228,6 +228,7 @@ def optimal_potential(mesh: Mesh, lam: Float[Array, "V 4"], rho_target: Float[Ar
 _optimal_potential_jit = jax.jit(_optimal_potential, static_argnames="mean_free")
 
 
+@functools.partial(jax.jit, static_argnames="mean_free")
 def _misfit(mesh: Mesh, rho, rho_target, mean_free: bool):
     mass = vertex_areas(mesh)
     z = rho - rho_target
@@ -382,18 +383,21 @@ def isometric_distortion(source: Mesh, deformed) -> dict[str, float]:
         raise MeshError(f"deformed has shape {x.shape}, the source {source.vertices.shape}")
     if isinstance(deformed, Mesh) and deformed.topology != source.topology:
         raise MeshError("deformed must have the source's connectivity (identical faces)")
-    _, (s, _, _) = procrustes_align(x, source.vertices, vertex_areas(source))
-    moved = Mesh(x, source.topology, validate=False)
-    edge = jnp.abs(s * edge_lengths(moved) / edge_lengths(source) - 1.0)
-    area = jnp.abs(s**2 * face_areas(moved) / face_areas(source) - 1.0)
-    angle = jnp.abs(corner_angles(moved) - corner_angles(source))
-    out = dict(edge_mean=jnp.mean(edge), edge_max=jnp.max(edge), area_mean=jnp.mean(area),
-               area_max=jnp.max(area), angle_mean_deg=jnp.degrees(jnp.mean(angle)), scale=s)
-    out = {k: float(v) for k, v in out.items()}
+    out = {k: float(v) for k, v in _distortion(source, Mesh(x, source.topology, validate=False)).items()}
     bad = [k for k, v in out.items() if not np.isfinite(v)]
     if bad:
         raise ValueError(f"distortion is not finite ({', '.join(bad)}): degenerate output mesh")
     return out
+
+
+@jax.jit
+def _distortion(source: Mesh, moved: Mesh):
+    _, (s, _, _) = procrustes_align(moved.vertices, source.vertices, vertex_areas(source))
+    edge = jnp.abs(s * edge_lengths(moved) / edge_lengths(source) - 1.0)
+    area = jnp.abs(s**2 * face_areas(moved) / face_areas(source) - 1.0)
+    angle = jnp.abs(corner_angles(moved) - corner_angles(source))
+    return dict(edge_mean=jnp.mean(edge), edge_max=jnp.max(edge), area_mean=jnp.mean(area),
+                area_max=jnp.max(area), angle_mean_deg=jnp.degrees(jnp.mean(angle)), scale=s)
 
 
 # -- the AIAP solver ------------------------------------------------------------------------------
