@@ -604,15 +604,22 @@ def test_newton_cg_continues_from_a_result(small):
     """init=AIAPResult continues a solve where it stopped: the same objective, and its first
     eigensolve needs no new factorisation (the result's factor of E − σM_V, σ below the
     eigenvalue of a fresh cold eigensolve, is reused); a result for another mesh is refused."""
+    from qsa_jax.linalg._cache import CACHE
+
     mesh, rho = small
-    first = aiap_spin_transform(mesh, rho, weight=3.0)
+    sizes = CACHE.maxsize, CACHE.per_structure
+    linalg.set_cache_size(16, 8)  # the default 2 per pattern may evict it after a failed trial
+    try:
+        first = aiap_spin_transform(mesh, rho, weight=3.0)
+        linalg.reset_counters()
+        again = aiap_spin_transform(mesh, rho, weight=3.0, init=first, max_steps=0)
+        assert linalg.counters()["factorizations"] == 0
+    finally:
+        linalg.set_cache_size(*sizes)
+    assert again.objective == pytest.approx(first.objective, rel=1e-7)
     gamma = float(aiap._eigen_state(mesh, jnp.asarray(first.rho), geometry.vertex_areas(mesh),
                                     jnp.zeros((mesh.n_vertices, 4)), np.nan)[2])
     assert first.shift is not None and 0 < gamma + first.shift <= 1e-2 * gamma
-    linalg.reset_counters()
-    again = aiap_spin_transform(mesh, rho, weight=3.0, init=first, max_steps=0)
-    assert linalg.counters()["factorizations"] == 0
-    assert again.objective == pytest.approx(first.objective, rel=1e-7)
     more = aiap_spin_transform(mesh, rho, weight=3.0, init=first)
     assert more.objective <= first.objective
     other = Mesh(*icosphere(1))
