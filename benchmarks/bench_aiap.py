@@ -243,7 +243,6 @@ def solver_section(report, wolf, rho, plain, t_plain):
                               "rows": rows}
     show(f"wolf0 → wolf1 (V={wolf[0].n_vertices}), plain spin {t_plain:.3f}s", rows)
     save(report)
-    return rows
 
 
 def tradeoff_section(report, wolf, rho, t_plain, pairs=3):

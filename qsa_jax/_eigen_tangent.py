@@ -25,7 +25,7 @@ from jaxtyping import Array, Float
 from . import linalg
 from . import quaternion as quat
 from ._newton import spin_eigen_defect
-from ._patterns import vertex_pattern
+from ._patterns import diagonal_entries, vertex_pattern
 from ._sparse_jacobian import VertexLocalJacobian
 from .geometry import face_areas
 from .linalg._cache import value_digest
@@ -47,13 +47,6 @@ def face_residual(mesh: Mesh, lam, rho) -> Float[Array, "F 4"]:
     d = dirac_face_blocks(mesh)
     lf = lam[mesh.faces]  # (F, 3, 4)
     return jnp.sum(quat.multiply(d, lf) - rho[mesh.faces][..., None] * lf / 3.0, axis=1)
-
-
-@functools.lru_cache(maxsize=32)
-def diagonal_entries(topology) -> np.ndarray:
-    """Index into the pattern of each vertex's diagonal entry (i, i), ordered by vertex."""
-    idx = np.flatnonzero(topology.pattern_rows == topology.pattern_cols)
-    return idx[np.argsort(topology.pattern_rows[idx])]
 
 
 @jax.jit

@@ -32,10 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-from ._newton import constrained_gauss_newton, spin_eigen_defect
+from ._newton import constrained_gauss_newton, eigen_row_norm, spin_eigen_defect
 from ._options import Progress
 from ._sparse_jacobian import VertexLocalJacobian
-from .dirac import spin_matrix_blocks
 from .geometry import apply_cotan_laplacian, procrustes_align, vertex_areas
 from .linalg import ConvergenceError
 from .mesh import Mesh
@@ -137,11 +136,9 @@ class SphereSolve:
         self.root = jnp.sqrt(mass)[:, None]
         rhs = apply_cotan_laplacian(mesh, self.target)
         self.lam = np.asarray(scale_to_poisson_target(mesh, jnp.asarray(self.lam), rhs))
-        t = self.topology
-        diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
-        e_diag = spin_matrix_blocks(mesh, jnp.asarray(self.rho))[diagonal, 0]  # real: Hermitian
         self.scales = jnp.stack((1.0 / jnp.linalg.norm(rhs / self.root),
-                                 1.0 / jnp.linalg.norm(e_diag[:, None] * self.lam / self.root)))
+                                 1.0 / eigen_row_norm(mesh, jnp.asarray(self.rho), self.lam,
+                                                      self.root)))
 
     def solve(self, *, tol: float = 1e-12, max_steps: int = 30) -> bool:
         """Newton from the current state; True when the equations and the normalisation hold

@@ -24,6 +24,7 @@ from jaxtyping import Array, Float
 
 from . import linalg
 from . import quaternion as quat
+from ._patterns import diagonal_entries
 from .dirac import spin_matrix_blocks
 
 
@@ -39,6 +40,14 @@ def spin_eigen_defect(mesh, rho, lam: Float[Array, "V 4"], gamma, mass: Float[Ar
     e_lam = jax.ops.segment_sum(quat.multiply(blocks, lam[t.pattern_cols]), t.pattern_rows,
                                 num_segments=t.n_vertices)
     return e_lam - gamma * mass[:, None] * lam
+
+
+def eigen_row_norm(mesh, rho, lam: Float[Array, "V 4"], root: Float[Array, "V 1"],
+                   rho_on: str = "vertex"):
+    """``‖diag(E(ρ)) λ / root‖``: the typical size of the eigen rows of :func:`spin_eigen_defect`
+    at λ (``root = √M_V``), by which the joint Newton systems scale them to size 1."""
+    e_diag = spin_matrix_blocks(mesh, rho, rho_on)[diagonal_entries(mesh.topology), 0]  # E Hermitian
+    return jnp.linalg.norm(e_diag[:, None] * lam / root)
 
 
 class DampedNormalEquations:

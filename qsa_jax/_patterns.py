@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
+
 from . import linalg
 
 
@@ -10,6 +12,13 @@ from . import linalg
 def vertex_pattern(topology) -> linalg.QuaternionPattern:
     """Quaternionic V×V pattern of the 1-ring (E(ρ), Eq. 4.5, and its solves)."""
     return linalg.QuaternionPattern(topology.pattern_rows, topology.pattern_cols, topology.n_vertices)
+
+
+@functools.lru_cache(maxsize=32)
+def diagonal_entries(topology) -> np.ndarray:
+    """Index into the pattern of each vertex's diagonal entry (i, i), ordered by vertex."""
+    idx = np.flatnonzero(topology.pattern_rows == topology.pattern_cols)
+    return idx[np.argsort(topology.pattern_rows[idx])]
 
 
 @functools.lru_cache(maxsize=32)

@@ -89,10 +89,10 @@ from jaxtyping import Array, Float
 
 from . import linalg
 from . import quaternion as quat
-from ._newton import DampedNormalEquations, backtrack, spin_eigen_defect, trust_update
+from ._newton import (DampedNormalEquations, backtrack, eigen_row_norm, spin_eigen_defect,
+                      trust_update)
 from ._eigen_tangent import (
     EigenTangent,
-    diagonal_entries as _diagonal_entries,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
     rho_jacobian,
@@ -101,7 +101,7 @@ from ._eigen_tangent import (
 )
 from ._sparse_jacobian import VertexLocalJacobian
 from ._options import Progress, progress_callback, renamed
-from ._patterns import scalar_pattern, vertex_pattern
+from ._patterns import diagonal_entries as _diagonal_entries, scalar_pattern, vertex_pattern
 from .dirac import check_rho, spin_matrix_blocks
 from .fit import half_density_potential
 from .geometry import corner_angles, edge_lengths, face_areas, procrustes_align, shape_distance, vertex_areas
@@ -904,11 +904,8 @@ def _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, tol, max_steps
                     energy=float(energy), misfit=float(misfit))
 
     state = exact(jnp.asarray(rho0))
-    t = mesh.topology
-    diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
-    e_diag = spin_matrix_blocks(mesh, state["rho"])[diagonal, 0]  # real: E is Hermitian
-    root = jnp.sqrt(mass)
-    s = eigen_weight / float(jnp.linalg.norm(e_diag[:, None] * state["lam"] / root[:, None]))
+    s = eigen_weight / float(eigen_row_norm(mesh, state["rho"], state["lam"],
+                                            jnp.sqrt(mass)[:, None]))
     scales = jnp.array([1.0 / float(jnp.sqrt(jnp.sum(mass))), np.sqrt(weight / ref), s])
     normal_equations = DampedNormalEquations()
     history = [(0, time.perf_counter() - start, state["f"])]

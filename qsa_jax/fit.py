@@ -44,7 +44,7 @@ import scipy.sparse as sp
 
 from . import linalg
 from . import quaternion as quat
-from .dirac import check_rho, spin_matrix_blocks
+from .dirac import check_rho
 from ._descent import DampedGaussNewtonDescent, TruncatedCG, _identity, _LevenbergMarquardt
 from ._options import Progress, moved, progress_callback, renamed
 from .geometry import (
@@ -61,7 +61,8 @@ from .geometry import (
     vertex_areas,
     vertex_normals,
 )
-from ._newton import DampedNormalEquations, backtrack, constrained_gauss_newton, spin_eigen_defect
+from ._newton import (DampedNormalEquations, backtrack, constrained_gauss_newton,
+                      eigen_row_norm, spin_eigen_defect)
 from ._sparse_jacobian import VertexLocalJacobian
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
 from .spin import (CONVENTIONS, poisson_rhs, scale_to_poisson_target, spin_transform,
@@ -666,14 +667,12 @@ class _SpinEquations:
             rho_structure = ((adjacency + sp.eye(V)) @ incidence).tocsr()
         self.jac_rho = VertexLocalJacobian(_equations_in_rho, rho_structure, 1)
         self.jac_lam = VertexLocalJacobian(_equations_in_lam, adjacency, 4)
-        self._diagonal = np.flatnonzero(t.pattern_rows == t.pattern_cols)
         self.rho_on = rho_on
 
     def scales(self, rho, lam, rhs):
         """Per-block scales making each block's typical size 1 (shape rows, eigen rows)."""
-        e_diag = spin_matrix_blocks(self.source, rho, self.rho_on)[self._diagonal, 0]  # E is Hermitian
         return jnp.stack((1.0 / jnp.linalg.norm(rhs / self.root),
-                          1.0 / jnp.linalg.norm(e_diag[:, None] * lam / self.root)))
+                          1.0 / eigen_row_norm(self.source, rho, lam, self.root, self.rho_on)))
 
     def _args(self, rhs, scales):
         return (self.source, rhs, self.mass, self.eig_mass, scales)

@@ -131,6 +131,14 @@ def ellipsoid(subdivisions: int, axes=(1.0, 1.5, 2.5)):
     return v * np.asarray(axes, dtype=np.float64), f
 
 
+def bumpy_mesh(subdivisions: int = 2, amplitude: float = 0.25):
+    """The bumpy sphere of the flow and encoding tests: an icosphere with r = 1 + a sin(3x) y."""
+    from qsa_jax import Mesh
+
+    v, f = icosphere(subdivisions)
+    return Mesh(v * (1.0 + amplitude * np.sin(3 * v[:, 0]) * v[:, 1])[:, None], f)
+
+
 def random_rigid_motion(seed: int = 0, scale: float = 1.0):
     """(R, t): a random proper rotation (scipy) and a translation of size ~``scale``."""
     from scipy.spatial.transform import Rotation

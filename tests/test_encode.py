@@ -11,25 +11,12 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from qsa_jax import Mesh, quaternion as quat
+from qsa_jax import Mesh
 from qsa_jax import _encode
-from qsa_jax.dirac import spin_matrix_blocks
 from qsa_jax.flow import decode, encode, from_sphere, to_sphere
 from qsa_jax.linalg import ConvergenceError
 
-from conftest import icosphere
-
-
-def _bumpy(sub=2, amp=0.25):
-    v, f = icosphere(sub)
-    x, y = v[:, 0], v[:, 1]
-    return Mesh(v * (1.0 + amp * np.sin(3 * x) * y)[:, None], f)
-
-
-def _masses(v, f):
-    """Barycentric vertex areas, NumPy."""
-    a = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    return np.bincount(f.reshape(-1), np.repeat(a / 3, 3), minlength=len(v))
+from conftest import bumpy_mesh, icosphere
 
 
 def _umeyama_error(x, y, w):
@@ -44,23 +31,16 @@ def _umeyama_error(x, y, w):
     return err.max() / np.max(np.linalg.norm(y - y.mean(0), axis=1))
 
 
-def _dense_smallest_eigenvalue(mesh, rho):
-    """Smallest eigenvalue of ``E(ρ) λ = γ M_V λ``, assembled densely from E's quaternion
-    blocks (4×4 left-multiplication matrices) and solved by SciPy."""
-    t = mesh.topology
-    blocks = spin_matrix_blocks(mesh, jnp.asarray(rho))
-    basis = jnp.eye(4)
-    left = np.asarray(jax.vmap(lambda e: quat.multiply(blocks, e[None, :]), out_axes=2)(basis))
-    V = mesh.n_vertices
-    E = np.zeros((4 * V, 4 * V))
-    for k in range(len(t.pattern_rows)):
-        i, j = t.pattern_rows[k], t.pattern_cols[k]
-        E[4 * i:4 * i + 4, 4 * j:4 * j + 4] += left[k]
-    m = np.repeat(_masses(np.asarray(mesh.vertices), np.asarray(mesh.faces)), 4)
+def _dense_smallest_eigenvalues(reference, mesh, rho):
+    """The 5 smallest eigenvalues of ``E(ρ) λ = γ M_V λ``: E and M_V from the NumPy reference
+    assembly (real form), solved densely by SciPy."""
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    E = reference.spin_matrix(V, F, np.asarray(rho)).toarray()
+    m = np.repeat(reference.vertex_areas(V, F), 4)
     return sl.eigh(0.5 * (E + E.T), np.diag(m), eigvals_only=True, subset_by_index=[0, 4])
 
 
-def test_equations_jacobian_matches_forward_mode_and_finite_differences():
+def test_equations_jacobian_matches_forward_mode_and_finite_differences(reference):
     # the coloured sparse Jacobian of the joint equations (sphere points, ρ, λ) against a dense
     # jacfwd; the γ column and the normalisation row against central differences
     v, f = icosphere(1)
@@ -91,7 +71,7 @@ def test_equations_jacobian_matches_forward_mode_and_finite_differences():
     def numpy_mean(zz):
         pts = np.asarray(_encode._points(jnp.asarray(zz[:, :2]), jnp.asarray(state.base),
                                          tangents, state.radius))
-        m = _masses(pts, f)
+        m = reference.vertex_areas(pts, f)
         return np.sum(m * zz[:, 2]) / m.sum()
 
     zn = np.asarray(z)
@@ -105,11 +85,11 @@ def test_equations_jacobian_matches_forward_mode_and_finite_differences():
 
 @pytest.fixture(scope="module")
 def bumpy_sphere():
-    mesh = _bumpy()
+    mesh = bumpy_mesh()
     return mesh, to_sphere(mesh, max_steps=10, strict=True)
 
 
-def test_exact_encoding_reproduces_a_real_shape(bumpy_sphere):
+def test_exact_encoding_reproduces_a_real_shape(bumpy_sphere, reference):
     # the 162-vertex bumpy sphere is not a spin transformation of its sphere (the fixed-sphere
     # fit leaves 2.8e-2, docs/flow.md); with the sphere's points as unknowns it is encoded to
     # rounding error, on a sphere that stays exactly round
@@ -121,17 +101,17 @@ def test_exact_encoding_reproduces_a_real_shape(bumpy_sphere):
     assert np.max(np.abs(r - sphere.radius)) <= 1e-12 * sphere.radius
     assert np.max(np.abs(y - np.asarray(sphere.vertices))) > 1e-3  # the points did move
     # ρ is "mean"-normalised with the *returned* sphere's masses (NumPy)
-    m = _masses(y, np.asarray(mesh.faces))
+    m = reference.vertex_areas(y, np.asarray(mesh.faces))
     rho = np.asarray(enc.rho)
     assert abs(np.sum(m * rho) / m.sum()) <= 1e-12 * np.abs(rho).max()
     spin = from_sphere(enc, enc.rho)
     x = np.asarray(mesh.vertices)
-    assert _umeyama_error(np.asarray(spin.vertices), x, _masses(x, np.asarray(mesh.faces))) \
-        <= 1e-9
+    assert _umeyama_error(np.asarray(spin.vertices), x,
+                          reference.vertex_areas(x, np.asarray(mesh.faces))) <= 1e-9
     assert enc.max_error <= 1e-9
     assert np.max(np.linalg.norm(np.asarray(decode(enc)) - x, axis=1)) <= 1e-9
     # from_sphere's eigenpair is the smallest one of the dense problem (SciPy)
-    dense = _dense_smallest_eigenvalue(enc.mesh, enc.rho)
+    dense = _dense_smallest_eigenvalues(reference, enc.mesh, enc.rho)
     assert float(spin.eigenvalue) == pytest.approx(dense[0], rel=1e-9)
     assert dense[4] - dense[0] > 1e-3 * abs(dense[4])  # separated: the quaternionic 4-fold
 

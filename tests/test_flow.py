@@ -29,7 +29,7 @@ from qsa_jax.flow import (
 )
 from qsa_jax.mesh import signed_volume, save_mesh
 
-from conftest import REPO_ROOT, icosphere
+from conftest import REPO_ROOT, bumpy_mesh, icosphere
 
 
 def _cmcf():
@@ -40,15 +40,9 @@ def _cmcf():
     return mod
 
 
-def _bumpy(sub=2, amp=0.25):
-    v, f = icosphere(sub)
-    x, y = v[:, 0], v[:, 1]
-    return Mesh(v * (1.0 + amp * np.sin(3 * x) * y)[:, None], f)
-
-
 @pytest.fixture(scope="module")
 def bumpy():
-    return _bumpy()
+    return bumpy_mesh()
 
 
 @pytest.fixture(scope="module")
@@ -169,7 +163,7 @@ def _angle_change(a, b):
 
 
 def test_to_sphere_is_round_to_1e4():
-    s = to_sphere(_bumpy(3), max_steps=10)
+    s = to_sphere(bumpy_mesh(3), max_steps=10)
     flow_only = s.path.mesh
     assert s.converged and s.projected and s.steps <= 10
     assert s.flow_roundness > 1e-3  # the flow alone stalls: the projection does the last step
@@ -193,7 +187,7 @@ def test_sphere_projection_solvers():
         assert np.max(np.abs(np.asarray(p.vertices) - np.asarray(on.vertices))) < 1e-10
     # a nearly round mesh: both put it on the sphere; the Dirichlet one minimises the cotangent
     # energy of the displacement, so it is below the radial one's (SciPy cotangent matrix)
-    near = willmore_flow(_bumpy(2), max_steps=4, tol=None).mesh
+    near = willmore_flow(bumpy_mesh(2), max_steps=4, tol=None).mesh
     cm = _cmcf()
     C = cm.cotan_matrix(np.asarray(near.vertices), np.asarray(near.faces))
     energies = {}
@@ -256,7 +250,7 @@ def test_shape_space_paths_and_family(sphere_mesh):
     assert np.allclose(np.asarray(fam.vertices[0]), np.asarray(spin.vertices), atol=1e-6)
     assert np.all(np.diff(np.asarray(fam.eigenvalues)) > 0)
     assert float(fam.residual[1]) > float(fam.residual[0])
-    other = encode(a, sphere=_bumpy(), solver="fixed")
+    other = encode(a, sphere=bumpy_mesh(), solver="fixed")
     with pytest.raises(MeshError, match="same sphere"):
         interpolate(ea, other, [0.5])
 
