@@ -12,8 +12,7 @@ from qsa_jax import Mesh, linalg, spin_transform
 from qsa_jax.flow import _ShiftPredictor, _curvature_flow, _rayleigh_quotient, _zero
 from qsa_jax.geometry import mean_curvature
 
-from conftest import icosphere
-from test_flow import _bumpy
+from conftest import bumpy_mesh, icosphere
 
 
 def test_rayleigh_quotient_against_dense_eigh():
@@ -49,7 +48,7 @@ def _flow(mesh, predict_shift, eigen_tol):
 
 
 def test_predicted_shifts_give_the_same_flow_in_fewer_solves():
-    mesh = _bumpy(3)  # 642 vertices
+    mesh = bumpy_mesh(3)  # 642 vertices
     # at the default eigen_tol (1e-7) this small mesh's solves take 2–3 solves either way
     plain, c_plain = _flow(mesh, False, 1e-10)
     shifted, c_shift = _flow(mesh, True, 1e-10)
@@ -70,7 +69,7 @@ def test_predicted_shifts_give_the_same_flow_in_fewer_solves():
 
 
 def test_a_prediction_above_the_eigenvalue_falls_back_and_widens_the_margin():
-    mesh = _bumpy(2)
+    mesh = bumpy_mesh(2)
     rho = -0.5 * mean_curvature(mesh)
     exact = spin_transform(mesh, rho, normalize="none")
     predictor = _ShiftPredictor()
