@@ -122,6 +122,15 @@ def rho_jacobian(mesh: Mesh, rho, lam, rho_on: str = "vertex") -> sp.csr_matrix:
     return sp.csr_matrix((data, indices, indptr), shape=(4 * V, V))
 
 
+@jax.jit
+def constant_derivative(mesh: Mesh, rho, lam):
+    """``B 1 = d(E(ρ + t)λ)/dt`` at t = 0 (V, 4): :func:`rho_jacobian` applied to ρ's
+    constant direction, without assembling B."""
+    per_face = _face_rho_jacobian(mesh, rho, lam).sum(axis=2)  # (F, 3, 4), summed over ρ_b
+    return jax.ops.segment_sum(per_face.reshape(-1, 4), mesh.faces.reshape(-1),
+                               num_segments=mesh.n_vertices)
+
+
 # Largest (γ − σ)/γ at which an eigensolve's factor of E − σm is reused for K: the error of K
 # along the next eigenvector is (γ − σ)/(γ₂ − σ), a few per cent of a Gauss–Newton step.
 _REUSE = 1e-2
@@ -195,19 +204,27 @@ def trial_shift(gamma: float, dgamma: float) -> float:
     is trusted) and by at least 10⁻³ of it. Shift-invert then gains a factor
     ``(γ′ − σ)/(γ₂′ − σ)`` a solve, and if ``0 < γ′ − σ ≤ 10⁻²γ′`` the trial's factor serves the
     next :class:`EigenTangent`; a σ above the new γ′ is caught by the eigensolver (default
-    shift). Used by AIAP's and the fit's ``newton_cg`` trials."""
+    shift). Used by AIAP's and the fit's ``newton_cg`` trials.
+
+    A small predicted change (margin within twice the reuse bound) gets a margin of ¾ of that
+    bound at most, so that the factor stays reusable."""
     predicted = gamma + dgamma
-    return -(predicted - max(0.5 * abs(dgamma), 1e-3 * abs(predicted)))
+    margin = max(0.5 * abs(dgamma), 1e-3 * abs(predicted))
+    if margin <= 2 * _REUSE * abs(predicted):
+        margin = min(margin, 0.75 * _REUSE * abs(predicted))
+    return -(predicted - margin)
 
 
 class CGResult(NamedTuple):
     x: np.ndarray
     steps: int
-    curvature: float  # xᵀ A x, for the quadratic model's value without another product
+    curvature: float  # xᵀ A x (= bᵀx from 0), the model's value without another product
     boundary: bool  # stopped on the trust-region boundary
+    upper: float = np.inf  # Gauss–Radau bound: bᵀA⁻¹b ≤ upper (with ``floor``)
 
 
-def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metric=None) -> CGResult:
+def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metric=None,
+                 floor=None, threshold=None) -> CGResult:
     """Preconditioned CG for ``apply(x) = b`` (A SPD), from 0, to relative residual ``rtol``;
     with ``radius``, Steihaug–Toint: stop where the iterate leaves ``‖x‖_W ≤ radius``
     (``W = diag(metric)``) and return the point on the boundary.
@@ -215,6 +232,11 @@ def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metri
     CG from 0 increases ``‖x‖_W`` monotonically (W the preconditioner's inverse, as in the
     callers), so the boundary point is the best model point on the ray, and iterations past
     the radius are never spent. Also stops at a direction of non-positive curvature.
+
+    With ``floor`` ≤ the smallest eigenvalue of the preconditioned A, ``upper`` bounds
+    ``bᵀA⁻¹b`` from above by Gauss–Radau quadrature (Golub & Meurant; the recurrence of
+    Meurant & Tichý's CGQ), as ``curvature`` bounds it from below; with ``threshold`` too, CG
+    stops as soon as the two decide on which side of it ``bᵀA⁻¹b`` lies.
     """
     x = np.zeros_like(b)
     r = b.copy()
@@ -223,10 +245,16 @@ def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metri
     rz = r @ z
     target = rtol * np.sqrt(rz)
     curvature, steps, boundary = 0.0, 0, False
-    while steps < max_steps and np.sqrt(max(rz, 0.0)) > target:
+    phi = np.inf if floor is None else 1.0 / floor  # ‖x* − x‖²_A ≤ φ rᵀz
+
+    def decided():
+        return threshold is not None and (curvature + phi * rz <= threshold
+                                          or curvature > threshold)
+    while steps < max_steps and np.sqrt(max(rz, 0.0)) > target and not decided():
         hp = np.asarray(apply(p))
         php = p @ hp
         if not php > 0:
+            phi = np.inf  # not SPD along p: no bound
             break
         alpha = rz / php
         xp = x @ hp  # xᵀ A p
@@ -245,5 +273,8 @@ def truncated_cg(apply, b, inverse_diagonal, rtol, max_steps, radius=None, metri
         r -= alpha * hp
         z = inverse_diagonal * r
         rz, rz_old = r @ z, rz
+        if floor is not None:
+            phi = (phi - alpha) / (floor * (phi - alpha) + rz / rz_old)
         p = z + (rz / rz_old) * p
-    return CGResult(x, steps, float(curvature), boundary)
+    upper = np.inf if floor is None or boundary else curvature + phi * max(rz, 0.0)
+    return CGResult(x, steps, float(curvature), boundary, float(upper))

@@ -93,6 +93,7 @@ from ._newton import (DampedNormalEquations, backtrack, eigen_row_norm, spin_eig
                       trust_update)
 from ._eigen_tangent import (
     EigenTangent,
+    constant_derivative,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
     rho_jacobian,
@@ -488,9 +489,22 @@ def _initial_lambda(mesh: Mesh, init, rho_target):
 
 def _relative(mesh, z, ref, mean_free):
     """``‖Π z‖ / ‖Π ref‖`` in M_V; the absolute ``‖Π z‖`` when ``Π ref = 0``."""
-    num = float(_misfit(mesh, z, jnp.zeros_like(z), mean_free))
-    den = float(_misfit(mesh, ref, jnp.zeros_like(ref), mean_free))
-    return float(np.sqrt(num / den)) if den > 0 else float(np.sqrt(num))
+    num = _misfit(mesh, z, jnp.zeros_like(z), mean_free)
+    den = _misfit(mesh, ref, jnp.zeros_like(ref), mean_free)
+    return jnp.sqrt(jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), num))
+
+
+@functools.partial(jax.jit, static_argnames="mean_free")
+def _result_metrics(mesh: Mesh, out: Mesh, lam, run_lam, rho, rho_t, mean_free: bool):
+    """The metrics of an :class:`AIAPResult` besides the distortion, in one dispatch."""
+    achieved = half_density_potential(mesh, out)
+    if mean_free:  # normalize="mean"
+        m = vertex_areas(mesh)
+        achieved = achieved - jnp.sum(m * achieved) / jnp.sum(m)
+    return dict(rho_misfit=_relative(mesh, rho - rho_t, rho_t, mean_free),
+                rho_achieved_misfit=_relative(mesh, achieved - rho_t, rho_t, mean_free),
+                integrability_energy=_integrability_free_constant(mesh, lam, rho),
+                conformal_variance=_log_conformal_variance(mesh, run_lam))
 
 
 _FORMULATIONS = ("potential", "sphere")
@@ -504,6 +518,12 @@ _EIGEN_TOL = 1e-8
 # the objective: there it adds the exact curvature along ρ′'s constant (docs/aiap.md). Farther
 # out that curvature shortens the steps: the constant direction flattens away from the optimum.
 _LOCAL = 0.1
+# CG steps spent at most on certifying "nothing left" near an optimum (each two solves): one or
+# two decide it on the wolf, where the CG of a step takes 4–11
+_CERTIFY_STEPS = 3
+# ... and only where the first, CG-free bound is within this factor of the threshold (2.7–6.3 at
+# the wolf's optima, above 70 after a change of weight)
+_CERTIFY_RANGE = 20.0
 
 
 @linalg.error_boundary
@@ -687,14 +707,9 @@ def aiap_spin_transform(
     x, poisson_res = integrate_lambda(mesh, lam)
     out_mesh = Mesh(x, mesh.topology, validate=False)
     metrics = isometric_distortion(mesh, out_mesh)
-    achieved = normalize_rho(mesh, half_density_potential(mesh, out_mesh), normalize=normalize)
-    metrics.update(
-        rho_misfit=_relative(mesh, rho - rho_t, rho_t, mean_free),
-        rho_achieved_misfit=_relative(mesh, achieved - rho_t, rho_t, mean_free),
-        integrability_energy=float(_integrability_free_constant(mesh, lam, rho)),
-        conformal_variance=float(_log_conformal_variance(mesh, run["lam"])),
-        poisson_residual=float(poisson_res),
-    )
+    metrics.update({k: float(v) for k, v in jax.device_get(_result_metrics(
+        mesh, out_mesh, lam, jnp.asarray(run["lam"]), jnp.asarray(rho), rho_t,
+        mean_free)).items()}, poisson_residual=float(poisson_res))
     return AIAPResult(
         vertices=np.asarray(x), lam=np.asarray(lam), rho=np.asarray(rho),
         rho_target=np.asarray(rho_t), objective=float(run["objective"]),
@@ -979,6 +994,7 @@ class _GaussNewtonSystem:
         self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, self.mass, "newton_cg",
                                     shift=shift)
         self.mesh, self.rho = mesh, jnp.asarray(rho)
+        self._constant = None
 
     def constant_curvature(self, u):
         """Along ρ′'s constant ``e``: ``(δλ, J e, δγ, dropped)`` with ``dropped`` the term
@@ -987,19 +1003,60 @@ class _GaussNewtonSystem:
         Near an optimum it is most of that curvature when the misfit ignores constants
         (``normalize="mean"``), so Gauss–Newton steps overshoot the constant.
         ``u″ = ∂²log|λ|²/∂c²`` comes from ``λ″ = −K(E″λ + 2(E′ − γ′m)λ′)``, E being quadratic in
-        a constant (Eq. 4.5, ``E″ = 2R(1)†M_F R(1)``). Two back-substitutions.
+        a constant (Eq. 4.5, ``E″ = 2R(1)†M_F R(1)``). Two back-substitutions, at the first
+        call only (``u`` is this point's log|λ|²).
         """
+        if self._constant is None:
+            self._constant = self._constant_curvature(u)
+        return self._constant
+
+    def _constant_curvature(self, u):
         m, e = self.mass, np.ones(self.V)
         lam1 = self.dlam(e)
         u1 = 2.0 * np.sum(self.lam * lam1, axis=1) / self.lam2  # J e
         g1 = self.dgamma(e)
-        e1_lam1 = rho_jacobian(self.mesh, self.rho, lam1) @ e  # E′λ′
-        e2_lam = rho_jacobian(self.mesh, self.rho + 1.0, self.lam) @ e - self.B @ e  # E″λ
+        e1_lam1 = np.asarray(constant_derivative(self.mesh, self.rho, lam1)).ravel()  # E′λ′
+        e2_lam = (np.asarray(constant_derivative(self.mesh, self.rho + 1.0, self.lam)).ravel()
+                  - self.B @ e)  # E″λ
         rhs = e2_lam + 2.0 * (e1_lam1 - g1 * np.repeat(m, 4) * lam1.ravel())
         lam2 = -self.tangent.k(rhs.reshape(self.V, 4))
         u2 = 2.0 * (np.sum(lam1**2, axis=1) + np.sum(self.lam * lam2, axis=1)) / self.lam2 - u1**2
         pu = self._centre(np.asarray(u))
         return lam1, u1, g1, float(m @ (pu * self._centre(u2))) / m.sum()
+
+    def nothing_left(self, u, g, augmented: bool, threshold: float) -> bool:
+        """Whether the decrease ``gᵀH⁻¹g`` that the step's model still offers (``g`` half the
+        gradient) is certified below ``threshold``: by a few CG steps with Gauss–Radau bounds
+        (:func:`truncated_cg`), where a CG that computes the step would take many.
+
+        Off ρ′'s constant, ``H ⪰ cM_V`` (the misfit; Gauss–Newton's part is PSD). With
+        ``"mean"`` the constant is eliminated first: ``gᵀH⁻¹g = g_e²/k + g_rᵀS⁻¹g_r`` with
+        ``k = eᵀHe``, the reduced gradient ``g_r = g − (He) g_e/k`` and the Schur complement
+        ``S ⪰ cM_V`` on the mean-free ρ′, so ``(cM_V)⁻¹S`` has no eigenvalue below 1 — the
+        Gauss–Radau node. ``augmented``: k with the exact curvature along the constant
+        (:meth:`constant_curvature`), the model of the local phase. Without that elimination
+        the constant's small curvature would leave the bounds loose.
+        """
+        m, c = self.mass, self.c
+        offset, apply, rhs = 0.0, self.hessian, -g
+        if self.mean_free:
+            _, u1, _, dropped = self.constant_curvature(u)
+            he = self.jtv(m * self._centre(u1)) / m.sum()  # H e (the misfit ignores constants)
+            k = float(m @ self._centre(u1)**2) / m.sum() + (max(dropped, 0.0) if augmented else 0)
+            if not k > 0:
+                return False
+            ge = float(np.sum(g))
+
+            def proj(x):  # a covector on the mean-free ρ′ (its M⁻¹-dual is mean-free)
+                return x - m * (np.sum(x) / m.sum())
+            b = proj(he)
+            offset, rhs = ge**2 / k, proj(he * (ge / k) - g)
+            apply = lambda v: proj(self.hessian(v)) - b * ((b @ v) / k)  # noqa: E731
+        if offset + rhs @ (rhs / (c * m)) > _CERTIFY_RANGE * threshold:
+            return False  # the first bound, far off: a step is due (as at a new weight)
+        cg = truncated_cg(apply, rhs, 1.0 / (c * m), 0.0, _CERTIFY_STEPS, floor=1.0,
+                          threshold=threshold - offset)
+        return offset + cg.upper <= threshold
 
     def along_constant(self, u, g, delta, curvature: float, mu: float):
         """The step minimising the model with the exact curvature along ρ′'s constant ``e``
@@ -1082,8 +1139,9 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         return energy + weight * misfit, energy, misfit
 
     def evaluate(rho, x0, shift=None):
+        # a Python float either way: a NumPy scalar would compile _eigen_state once more
         values, lam, gamma, u, _ = _eigen_state(mesh, rho, m, x0, np.nan if shift is None
-                                                else shift, _EIGEN_TOL)
+                                                else float(shift), _EIGEN_TOL)
         f, energy, misfit = objective(rho, u)
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
                     misfit=misfit, shift=shift)
@@ -1096,10 +1154,15 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
     # trust radius on ‖δ‖_{M_V}: Gauss–Newton steps past it can jump to another eigenvector branch
     radius = float(np.sqrt(ref)) if ref > 0 else 1.0
     mu, reason, steps, evaluations, cg_total = 1e-3, "max_steps", 0, 1, 0
+    local = start_shift is not None  # a continued solve starts near an optimum
     for steps in range(1, max_steps + 1):
         system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
                                     state["values"], m, state["shift"], c, mean_free)
         g = system.gradient(state["u"], np.asarray(state["rho"] - rho_t))
+        # near an optimum, a bound on what is left often spares the CG that would confirm it
+        if local and system.nothing_left(state["u"], g, mean_free, tol * state["f"]):
+            reason, steps = "energy", steps - 1
+            break
         # Steihaug–Toint CG: iterations past the trust radius are never spent
         cg = truncated_cg(lambda v: system.hessian(v, mu), -g, 1.0 / (c * (1.0 + mu) * mass),
                           cg_tol, 50, radius=radius, metric=mass)
@@ -1282,6 +1345,10 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
     weights = np.sort(np.asarray(weights, dtype=np.float64).ravel())
     if weights.size == 0 or not np.all(np.isfinite(weights)) or weights.min() <= 0:
         raise ValueError(f"weights must be a non-empty sequence of positive numbers, got {weights}")
+    if target is not None:  # checked before any solve
+        y = target.vertices if isinstance(target, Mesh) else jnp.asarray(target, jnp.float64)
+        if y.shape != mesh.vertices.shape:
+            raise MeshError(f"target has shape {y.shape}, the mesh {mesh.vertices.shape}")
     progress = progress_callback(progress)
     results = [None] * len(weights)
     init = options.pop("init", "naive")
@@ -1299,9 +1366,6 @@ def aiap_tradeoff(mesh: Mesh, rho_target, weights, *, warm_start: bool = True,
             progress(Progress("aiap_tradeoff", "weight", step=k, seconds=res.seconds, value=float(w)))
     col = lambda key: np.array([r.metrics[key] for r in results])  # noqa: E731
     if target is not None:
-        y = target.vertices if isinstance(target, Mesh) else jnp.asarray(target, jnp.float64)
-        if y.shape != mesh.vertices.shape:
-            raise MeshError(f"target has shape {y.shape}, the mesh {mesh.vertices.shape}")
         w = vertex_areas(Mesh(y, mesh.topology, validate=False))
         distance = np.array([float(shape_distance(r.vertices, y, w)) for r in results])
     else:

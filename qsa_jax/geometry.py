@@ -252,6 +252,7 @@ def rms_radius(target, weights):
     return jnp.sqrt(jnp.sum(w[:, None] * centred**2))
 
 
+@jax.jit
 def shape_distance(x, target, weights):
     """Weighted RMS distance after similarity alignment, relative to the target's RMS radius."""
     aligned, _ = procrustes_align(x, target, weights)

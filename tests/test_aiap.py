@@ -221,6 +221,10 @@ def test_aiap_rejects_bad_input(small):
         aiap_spin_transform(mesh, rho, formulation="sphere", solver="newton")
     with pytest.raises(ValueError, match="weights"):
         aiap_tradeoff(mesh, rho, [])
+    before = linalg.counters()["factorizations"]
+    with pytest.raises(MeshError, match="target has shape"):  # before any solve
+        aiap_tradeoff(mesh, rho, [1.0, 3.0], target=np.zeros((5, 3)))
+    assert linalg.counters()["factorizations"] == before
     v, f = icosphere(1)
     two = Mesh(np.vstack([v, v + 3.0]), np.vstack([f, f + len(v)]))
     with pytest.raises(MeshError, match="components"):
@@ -598,6 +602,56 @@ def test_newton_cg_curvature_along_the_constant_matches_finite_differences(reduc
         assert abs(model(step + t * d) - model(step - t * d)) <= 1e-6 * abs(model(step))
     np.testing.assert_allclose(lam_step, a * system.dlam(delta.x) + b * system.dlam(e), atol=1e-12)
     np.testing.assert_allclose(dgamma, system.dgamma(step), rtol=1e-10)
+
+
+def test_truncated_cg_gauss_radau_bounds_bracket_a_dense_solve():
+    """With a floor under the preconditioned spectrum, CG's ``curvature`` and ``upper`` bracket
+    bᵀA⁻¹b (a dense solve) at every step and close on it; given a threshold, CG stops as soon
+    as the bracket lies on one side of it."""
+    rng = np.random.default_rng(11)
+    n = 60
+    q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    d = rng.uniform(0.5, 2.0, n)  # the preconditioner diag(d); (diag d)⁻¹A has the spectrum ev
+    ev = np.concatenate([[1.0, 1.02], rng.uniform(1.0, 40.0, n - 2)])
+    A = np.sqrt(d)[:, None] * (q * ev) @ q.T * np.sqrt(d)[None, :]
+    b = rng.standard_normal(n)
+    exact = b @ np.linalg.solve(A, b)
+    gaps = []
+    for steps in range(0, 30, 2):
+        cg = truncated_cg(lambda v: A @ v, b, 1.0 / d, 0.0, steps, floor=1.0)
+        assert cg.curvature <= exact * (1 + 1e-12) and exact <= cg.upper * (1 + 1e-12)
+        gaps.append(cg.upper - cg.curvature)
+    assert gaps[-1] <= 1e-8 * exact and gaps[0] == pytest.approx(b @ (b / d))  # bᵀP⁻¹b / floor
+    for threshold in (0.9 * exact, 1.1 * exact):
+        cg = truncated_cg(lambda v: A @ v, b, 1.0 / d, 0.0, 100, floor=1.0, threshold=threshold)
+        assert (cg.upper <= threshold) == (threshold > exact)
+        assert (cg.curvature > threshold) == (threshold < exact)
+        assert 0 < cg.steps < 30
+    assert truncated_cg(lambda v: A @ v, b, 1.0 / d, 0.0, 5).upper == np.inf  # no floor, no bound
+
+
+@pytest.mark.parametrize("mean_free, augmented", [(True, True), (True, False), (False, False)])
+def test_newton_cg_nothing_left_is_never_certified_above_the_dense_decrement(reduced, mean_free,
+                                                                             augmented):
+    """``nothing_left(threshold)`` never holds where the model's decrease gᵀH⁻¹g (dense H from
+    Hessian products; with the exact curvature along ρ′'s constant when ``augmented``) exceeds
+    the threshold, and holds from a little above it: with ρ′'s constant eliminated, two
+    Gauss–Radau CG steps decide it."""
+    mesh, rho, u, _, (values, lam, gamma), _ = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    c = 2.0
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, m, None, c, mean_free)
+    rng = np.random.default_rng(12)
+    target = np.asarray(rho) + 0.3 * rng.standard_normal(mesh.n_vertices)
+    g = system.gradient(u, np.asarray(rho) - target)
+    H = np.stack([system.hessian(e) for e in np.eye(mesh.n_vertices)], 1)
+    if augmented:
+        H = H + system.constant_curvature(u)[3] * np.outer(m, m) / m.sum()**2
+    D = g @ np.linalg.solve(0.5 * (H + H.T), g)
+    for factor in (0.5, 0.99):
+        assert not system.nothing_left(u, g, augmented, factor * D)
+    assert system.nothing_left(u, g, augmented, 1.5 * D)
+    assert not system.nothing_left(u, g, augmented, 1e-3 * D)
 
 
 def test_newton_cg_continues_from_a_result(small):
