@@ -123,12 +123,23 @@ def rho_jacobian(mesh: Mesh, rho, lam, rho_on: str = "vertex") -> sp.csr_matrix:
 
 
 @jax.jit
-def constant_derivative(mesh: Mesh, rho, lam):
-    """``B 1 = d(E(ρ + t)λ)/dt`` at t = 0 (V, 4): :func:`rho_jacobian` applied to ρ's
-    constant direction, without assembling B."""
-    per_face = _face_rho_jacobian(mesh, rho, lam).sum(axis=2)  # (F, 3, 4), summed over ρ_b
-    return jax.ops.segment_sum(per_face.reshape(-1, 4), mesh.faces.reshape(-1),
-                               num_segments=mesh.n_vertices)
+def constant_derivatives(mesh: Mesh, rho, lam, x):
+    """Along ρ's constant, ``(E′x, E″λ)`` (each (V, 4)): ``E′ = dE(ρ + t)/dt`` and
+    ``E″ = d²E(ρ + t)/dt² = 2R(1)†M_F R(1)`` at t = 0 (E is quadratic in t, Eq. 4.5).
+
+    With ``S_t(y) = Σ_{b∈t} y_b`` and the face residual r_t (Eq. 4.3),
+    ``(E′x)_a = −Σ_{t∋a} (A_t/3)[(d̄_ta − ρ_a/3) S_t(x) + r_t(x)]`` (:func:`rho_jacobian`
+    applied to the constant) and ``(E″λ)_a = (2/9) Σ_{t∋a} A_t S_t(λ)``.
+    """
+    area = face_areas(mesh)[:, None, None]
+    sx = jnp.sum(x[mesh.faces], axis=1)[:, None]  # (F, 1, 4)
+    term = (quat.multiply(quat.conjugate(dirac_face_blocks(mesh)), sx)
+            - (rho[mesh.faces][..., None] / 3.0) * sx + face_residual(mesh, x, rho)[:, None])
+    scatter = lambda y: jax.ops.segment_sum(y.reshape(-1, 4), mesh.faces.reshape(-1),  # noqa: E731
+                                            num_segments=mesh.n_vertices)
+    s_lam = jnp.sum(lam[mesh.faces], axis=1)[:, None]
+    return (scatter(-(area / 3.0) * term),
+            scatter(jnp.broadcast_to((2.0 / 9.0) * area * s_lam, term.shape)))
 
 
 # Largest (γ − σ)/γ at which an eigensolve's factor of E − σm is reused for K: the error of K

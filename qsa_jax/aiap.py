@@ -93,7 +93,7 @@ from ._newton import (DampedNormalEquations, backtrack, eigen_row_norm, spin_eig
                       trust_update)
 from ._eigen_tangent import (
     EigenTangent,
-    constant_derivative,
+    constant_derivatives,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
     rho_jacobian,
@@ -595,7 +595,8 @@ def aiap_spin_transform(
         continue from its λ or ρ′ (``"newton_cg"`` then reuses its last factorisation, as
         :func:`aiap_tradeoff` does between weights).
     tol : stop when the relative decrease of the objective falls below tol ("newton_cg" also
-        when the model's predicted decrease does; "newton": once; L-BFGS: for two iterations).
+        when the model's predicted decrease does, or a Gauss–Radau bound on what it can still
+        give; "newton": once; L-BFGS: for two iterations).
         Default 1e-3 "newton_cg", 1e-6 "newton", 1e-7 "lbfgs", 1e-9 "sphere".
     gtol : "sphere": stop when ``⟨g, H₀ g⟩ ≤ gtol · objective`` (preconditioned gradient).
     atol : "sphere": stop when the objective is below atol (exact solutions, e.g. ρ = 0);
@@ -1015,9 +1016,8 @@ class _GaussNewtonSystem:
         lam1 = self.dlam(e)
         u1 = 2.0 * np.sum(self.lam * lam1, axis=1) / self.lam2  # J e
         g1 = self.dgamma(e)
-        e1_lam1 = np.asarray(constant_derivative(self.mesh, self.rho, lam1)).ravel()  # E′λ′
-        e2_lam = (np.asarray(constant_derivative(self.mesh, self.rho + 1.0, self.lam)).ravel()
-                  - self.B @ e)  # E″λ
+        e1_lam1, e2_lam = (np.asarray(y).ravel() for y in constant_derivatives(
+            self.mesh, self.rho, jnp.asarray(self.lam), jnp.asarray(lam1)))  # E′λ′, E″λ
         rhs = e2_lam + 2.0 * (e1_lam1 - g1 * np.repeat(m, 4) * lam1.ravel())
         lam2 = -self.tangent.k(rhs.reshape(self.V, 4))
         u2 = 2.0 * (np.sum(lam1**2, axis=1) + np.sum(self.lam * lam2, axis=1)) / self.lam2 - u1**2

@@ -529,6 +529,26 @@ def test_newton_cg_jacobian_matches_finite_differences(reduced):
     np.testing.assert_allclose(system.B @ v, np.asarray(de).ravel(), atol=1e-12 * np.abs(de).max())
 
 
+def test_constant_derivatives_match_autodiff(small):
+    """``constant_derivatives``' closed forms of ``dE(ρ + t)x/dt`` and ``d²E(ρ + t)λ/dt²``
+    against JAX's forward-mode derivatives of ``E(ρ + t)`` applied by ``spin_eigen_defect``."""
+    from qsa_jax._eigen_tangent import constant_derivatives
+
+    mesh, rho = small
+    rng = np.random.default_rng(8)
+    lam, x = (jnp.asarray(rng.standard_normal((mesh.n_vertices, 4))) for _ in range(2))
+    m = geometry.vertex_areas(mesh)
+    rho = jnp.asarray(rho)
+    applied = lambda t, y: aiap.spin_eigen_defect(mesh, rho + t, y, 0.0, m)  # noqa: E731  E(ρ+t)y
+    d1 = jax.jvp(lambda t: applied(t, x), (0.0,), (1.0,))[1]
+    d2 = jax.jvp(lambda s: jax.jvp(lambda t: applied(t, lam), (s,), (1.0,))[1], (0.0,), (1.0,))[1]
+    e1, e2 = constant_derivatives(mesh, rho, lam, x)
+    np.testing.assert_allclose(np.asarray(e1).ravel(), np.asarray(d1).ravel(),
+                               atol=1e-12 * np.abs(d1).max())
+    np.testing.assert_allclose(np.asarray(e2).ravel(), np.asarray(d2).ravel(),
+                               atol=1e-12 * np.abs(d2).max())
+
+
 def test_newton_cg_step_matches_a_dense_gauss_newton_solve(reduced):
     """The gradient of (P) against central differences of the objective, and the CG step
     against a dense solve of the Gauss–Newton system built from the finite-difference J."""
