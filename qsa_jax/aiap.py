@@ -494,17 +494,23 @@ def _relative(mesh, z, ref, mean_free):
     return jnp.sqrt(jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), num))
 
 
-@functools.partial(jax.jit, static_argnames="mean_free")
-def _result_metrics(mesh: Mesh, out: Mesh, lam, run_lam, rho, rho_t, mean_free: bool):
-    """The metrics of an :class:`AIAPResult` besides the distortion, in one dispatch."""
-    achieved = half_density_potential(mesh, out)
-    if mean_free:  # normalize="mean"
-        m = vertex_areas(mesh)
-        achieved = achieved - jnp.sum(m * achieved) / jnp.sum(m)
-    return dict(rho_misfit=_relative(mesh, rho - rho_t, rho_t, mean_free),
-                rho_achieved_misfit=_relative(mesh, achieved - rho_t, rho_t, mean_free),
-                integrability_energy=_integrability_free_constant(mesh, lam, rho),
-                conformal_variance=_log_conformal_variance(mesh, run_lam))
+@functools.partial(jax.jit, static_argnames=("mean_free", "exact"))
+def _finish(mesh: Mesh, run_lam, rho, rho_t, mean_free: bool, exact: bool):
+    """An :class:`AIAPResult`'s arrays and metrics in one dispatch: ``(λ, vertices,
+    spin_vertices, metrics)``, λ the solver's normalised vertex-wise and integrated (the step of
+    Sec. 7.1); with ``exact``, ``spin_vertices`` integrates the solver's λ itself (else None)."""
+    lam = canonical_eigenvector(vertex_areas(mesh), _retract(run_lam))
+    x, poisson_res = integrate_lambda(mesh, lam)
+    out = Mesh(x, mesh.topology, validate=False)
+    achieved = normalize_rho(mesh, half_density_potential(mesh, out),
+                             normalize="mean" if mean_free else "none")
+    metrics = dict(_distortion(mesh, out), rho_misfit=_relative(mesh, rho - rho_t, rho_t, mean_free),
+                   rho_achieved_misfit=_relative(mesh, achieved - rho_t, rho_t, mean_free),
+                   integrability_energy=_integrability_free_constant(mesh, lam, rho),
+                   conformal_variance=_log_conformal_variance(mesh, run_lam),
+                   poisson_residual=poisson_res)
+    spin_x = _integrate_lambda(mesh, run_lam, placement="area")[0] if exact else None
+    return lam, x, spin_x, metrics
 
 
 _FORMULATIONS = ("potential", "sphere")
@@ -521,8 +527,8 @@ _LOCAL = 0.1
 # CG steps spent at most on certifying "nothing left" near an optimum (each two solves): one or
 # two decide it on the wolf, where the CG of a step takes 4–11
 _CERTIFY_STEPS = 3
-# ... and only where the first, CG-free bound is within this factor of the threshold (2.7–6.3 at
-# the wolf's optima, above 70 after a change of weight)
+# ... and only where the first, CG-free bound is within this factor of the threshold (2–6 at the
+# wolf's optima, above 70 after a change of weight)
 _CERTIFY_RANGE = 20.0
 
 
@@ -701,16 +707,18 @@ def aiap_spin_transform(
             run = _solve_potential(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                    float(atol), int(max_steps), options, progress)
     if not np.isfinite(run["objective"]):
-        raise FloatingPointError("the AIAP objective became NaN/inf; check the mesh and ρ")
+        raise linalg.HealthError("the AIAP objective became NaN/inf: check that the mesh has no "
+                                 "degenerate faces and that ρ is finite and of moderate size")
 
-    lam = canonical_eigenvector(vertex_areas(mesh), _retract(run["lam"]))
     rho = run["rho"]
-    x, poisson_res = integrate_lambda(mesh, lam)
-    out_mesh = Mesh(x, mesh.topology, validate=False)
-    metrics = isometric_distortion(mesh, out_mesh)
-    metrics.update({k: float(v) for k, v in jax.device_get(_result_metrics(
-        mesh, out_mesh, lam, jnp.asarray(run["lam"]), jnp.asarray(rho), rho_t,
-        mean_free)).items()}, poisson_residual=float(poisson_res))
+    exact = solver == "newton_cg"  # its exact spin transformation is integrated here too
+    lam, x, spin_x, metrics = jax.device_get(_finish(
+        mesh, jnp.asarray(run["lam"]), jnp.asarray(rho), rho_t, mean_free, exact))
+    metrics = {k: float(v) for k, v in metrics.items()}
+    bad = [k for k, v in metrics.items() if not np.isfinite(v)]
+    if bad:
+        raise linalg.HealthError(f"the AIAP result is not finite ({', '.join(bad)}): a degenerate "
+                                 "output mesh; try a larger weight or a smaller ρ")
     return AIAPResult(
         vertices=np.asarray(x), lam=np.asarray(lam), rho=np.asarray(rho),
         rho_target=np.asarray(rho_t), objective=float(run["objective"]),
@@ -718,7 +726,7 @@ def aiap_spin_transform(
         formulation=formulation, solver=solver, steps=int(run["iterations"]),
         evaluations=int(run["evaluations"]), converged=bool(run["converged"]),
         reason=run["reason"], metrics=metrics, history=run["history"],
-        seconds=float(run["seconds"]), spin_vertices=run.get("spin_vertices"),
+        seconds=float(run["seconds"]), spin_vertices=spin_x if exact else run.get("spin_vertices"),
         shift=run.get("shift"), topology=mesh.topology)
 
 
@@ -1205,13 +1213,11 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         if decrease <= tol:
             reason = "energy"
             break
-    lam = state["lam"]
-    spin_vertices, _ = _integrate_lambda(mesh, lam, placement="area")
-    return dict(lam=lam, rho=state["rho"], objective=state["f"], energy=state["energy"],
+    # spin_vertices, the exact spin transformation by ρ′, are integrated with the result's
+    return dict(lam=state["lam"], rho=state["rho"], objective=state["f"], energy=state["energy"],
                 misfit=state["misfit"], iterations=steps, evaluations=evaluations,
                 converged=reason in ("energy", "line_search"), reason=reason, history=history,
-                seconds=time.perf_counter() - start, spin_vertices=np.asarray(spin_vertices),
-                cg_steps=cg_total, shift=state["shift"])
+                seconds=time.perf_counter() - start, cg_steps=cg_total, shift=state["shift"])
 
 
 def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_iter, mem,

@@ -652,7 +652,10 @@ def _run_task(task: _Task) -> dict:
         bad = [k for k, v in arrays.items()
                if np.issubdtype(np.asarray(v).dtype, np.floating) and not np.isfinite(v).all()]
         if bad:
-            raise FloatingPointError(f"non-finite values in {', '.join(bad)}")
+            from .linalg import HealthError
+
+            raise HealthError(f"non-finite values in {', '.join(bad)}: check the mesh and the "
+                              "job's options")
         out = {"status": "done", "error": "", "arrays": arrays, "numbers": numbers,
                "mesh": None if mesh is None else (np.asarray(mesh.vertices), mesh.faces)}
     except Exception as exc:  # recorded, so that one bad mesh does not stop the batch
