@@ -182,7 +182,7 @@ class EigenTangent:
         pattern = vertex_pattern(mesh.topology)
         # looked up at every use: the cache may have recycled the factor in between
         self._factor = None
-        if shift is not None and 0 < float(gamma) + float(shift) <= _REUSE * abs(float(gamma)):
+        if shift is not None and reuses(gamma, shift):
             try:
                 self._factor = shifted_factor(pattern, np.asarray(values), m, float(shift), backend)
             except linalg.FactorizationError:  # γ − σ ≤ 0 in round-off
@@ -207,6 +207,18 @@ class EigenTangent:
     def dlam_adjoint(self, w):
         """``−Bᵀ K w``, the adjoint of :meth:`dlam` (w of shape (V, 4))."""
         return -(self.B.T @ self.k(np.asarray(w).reshape(self.V, 4)).ravel())
+
+
+def reuses(gamma: float, shift: float) -> bool:
+    """Whether the factor of ``E + shift·m`` serves :class:`EigenTangent` at eigenvalue γ:
+    ``0 < γ − σ ≤ 10⁻²γ`` (σ = −shift)."""
+    return bool(0 < float(gamma) + float(shift) <= _REUSE * abs(float(gamma)))
+
+
+def reusable_shift(gamma: float) -> float:
+    """The ``−σ`` of a factor that :class:`EigenTangent` reuses at eigenvalue γ (σ half the
+    reuse bound below it)."""
+    return -(gamma - 0.5 * _REUSE * abs(gamma))
 
 
 def trial_shift(gamma: float, dgamma: float) -> float:

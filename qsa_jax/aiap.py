@@ -96,6 +96,8 @@ from ._eigen_tangent import (
     constant_derivatives,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
+    reusable_shift,
+    reuses,
     rho_jacobian,
     trial_shift,
     truncated_cg,
@@ -520,6 +522,10 @@ _CG_TOL = 0.03
 # eigensolver tolerance of "newton_cg"'s trials (relative residual, as spin_transform's tol;
 # 1e-10 took 11 % more solves on the wolf for the same optimum to 7 digits)
 _EIGEN_TOL = 1e-8
+# ... and of a trial whose factor will not serve the next K (its shift far below the new γ): it
+# only decides acceptance, and an accepted one is refined at a reusable shift. Saves 11 of 137
+# solves on the wolf's cold solve (docs/aiap.md)
+_LOOSE_TOL = 1e-4
 # "newton_cg" is in its local phase where a step's predicted decrease is below this fraction of
 # the objective: there it adds the exact curvature along ρ′'s constant (docs/aiap.md). Farther
 # out that curvature shortens the steps: the constant direction flattens away from the optimum.
@@ -1146,13 +1152,14 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         misfit = float(mass @ z**2) / (ref if ref > 0 else 1.0)
         return energy + weight * misfit, energy, misfit
 
-    def evaluate(rho, x0, shift=None):
+    def evaluate(rho, x0, shift=None, loose=False):
         # a Python float either way: a NumPy scalar would compile _eigen_state once more
         values, lam, gamma, u, _ = _eigen_state(mesh, rho, m, x0, np.nan if shift is None
-                                                else float(shift), _EIGEN_TOL)
+                                                else float(shift),
+                                                _LOOSE_TOL if loose else _EIGEN_TOL)
         f, energy, misfit = objective(rho, u)
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
-                    misfit=misfit, shift=shift)
+                    misfit=misfit, shift=shift, loose=loose)
 
     # the eigensolver's own warm start, if any, and the factor of the solve this one continues
     state = evaluate(jnp.asarray(rho0), None, start_shift)
@@ -1195,11 +1202,18 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         if lam_step is None:
             lam_step, dgamma = system.dlam(delta), system.dgamma(delta)
         gamma = float(state["gamma"])
-        alpha, trial, tries = backtrack(
-            lambda a: evaluate(state["rho"] + a * jnp.asarray(delta),
-                               jnp.asarray(system.lam + a * lam_step),
-                               trial_shift(gamma, a * dgamma)), state["f"], 4, 0.25)
+
+        def trial_at(a):
+            # a trial whose shift lies too far below its eigenvalue for its factor to serve the
+            # next K is solved loosely (enough to accept or reject it), and refined if accepted
+            shift = trial_shift(gamma, a * dgamma)
+            return evaluate(state["rho"] + a * jnp.asarray(delta),
+                            jnp.asarray(system.lam + a * lam_step), shift,
+                            not reuses(gamma + a * dgamma, shift))
+        alpha, trial, tries = backtrack(trial_at, state["f"], 4, 0.25)
         evaluations += tries
+        if trial["loose"] and trial["f"] < state["f"]:
+            trial = evaluate(trial["rho"], trial["lam"], reusable_shift(float(trial["gamma"])))
         if not trial["f"] < state["f"]:
             reason, steps = "line_search", steps - 1
             break
