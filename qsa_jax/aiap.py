@@ -678,12 +678,14 @@ def aiap_spin_transform(
     mean_free = normalize == "mean"
     rho_t = normalize_rho(mesh, check_rho(mesh, rho_target), normalize=normalize)
     weight = float(weight)
-    start_shift = None
+    start_shift, certify_first = None, False
     if isinstance(init, AIAPResult):  # continue a previous solve
         if init.vertices.shape != mesh.vertices.shape:
             raise ValueError(f"init is a result for {init.vertices.shape[0]} vertices, the mesh "
                              f"has {mesh.n_vertices}")
         start_shift = init.shift if init.solver == solver == "newton_cg" else None
+        # the same problem continued: its optimum may be reached already (a new weight moves it)
+        certify_first = start_shift is not None and init.weight == weight
         init = init.lam if formulation == "sphere" else init.rho
     if formulation == "sphere":
         lam0 = _initial_lambda(mesh, init, rho_t)
@@ -705,7 +707,8 @@ def aiap_spin_transform(
                                  "solver='lbfgs' and 'newton'; 'newton_cg' runs its own "
                                  "eigensolves (tol 1e-10)")
             run = _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, float(tol),
-                                             int(max_steps), _CG_TOL, progress, start_shift)
+                                             int(max_steps), _CG_TOL, progress, start_shift,
+                                             certify_first)
         elif solver == "newton":
             run = _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                           int(max_steps), float(eigen_weight), options, progress)
@@ -1132,7 +1135,7 @@ class _GaussNewtonSystem:
 
 
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
-                               progress, start_shift=None):
+                               progress, start_shift=None, certify_first=False):
     """Levenberg–Marquardt on (P) in ρ′ alone: each step a truncated (Steihaug–Toint) CG on the
     Gauss–Newton system (Jacobian of log|λ|² by implicit differentiation), every trial an exact
     eigensolve started from the linearised eigenvector and shift-inverted just below the
@@ -1169,7 +1172,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
     # trust radius on ‖δ‖_{M_V}: Gauss–Newton steps past it can jump to another eigenvector branch
     radius = float(np.sqrt(ref)) if ref > 0 else 1.0
     mu, reason, steps, evaluations, cg_total = 1e-3, "max_steps", 0, 1, 0
-    local = start_shift is not None  # a continued solve starts near an optimum
+    local = certify_first
     for steps in range(1, max_steps + 1):
         system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
                                     state["values"], m, state["shift"], c, mean_free)
