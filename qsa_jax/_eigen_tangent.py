@@ -89,7 +89,8 @@ def _rho_jacobian_layout(topology):
     cols = np.broadcast_to(b, (len(faces), 3, 3, 4)).ravel()
     keys, inverse = np.unique(rows.astype(np.int64) * V + cols, return_inverse=True)
     indptr = np.searchsorted(keys // V, np.arange(4 * V + 1))
-    return inverse, (keys % V).astype(np.int32), indptr.astype(np.int32), len(keys)
+    return (jnp.asarray(inverse, jnp.int32), (keys % V).astype(np.int32), indptr.astype(np.int32),
+            len(keys))
 
 
 def _eigen_rows_in_face_rho(rho, lam, mesh):
@@ -117,9 +118,16 @@ def rho_jacobian(mesh: Mesh, rho, lam, rho_on: str = "vertex") -> sp.csr_matrix:
         return _face_rho_coloring(mesh.topology)(jnp.asarray(rho)[:, None], lam, mesh)[1]
     V = mesh.n_vertices
     inverse, indices, indptr, nnz = _rho_jacobian_layout(mesh.topology)
-    data = np.bincount(inverse, weights=np.asarray(_face_rho_jacobian(mesh, rho, lam)).ravel(),
-                       minlength=nnz)
+    data = np.asarray(_summed_face_rho_jacobian(mesh, rho, lam, inverse, nnz))
     return sp.csr_matrix((data, indices, indptr), shape=(4 * V, V))
+
+
+@functools.partial(jax.jit, static_argnames="nnz")
+def _summed_face_rho_jacobian(mesh: Mesh, rho, lam, inverse, nnz: int):
+    """The face terms of :func:`_face_rho_jacobian` summed into B's CSR entries (on the
+    device: a third of the values to transfer)."""
+    return jax.ops.segment_sum(_face_rho_jacobian(mesh, rho, lam).ravel(), inverse,
+                               num_segments=nnz)
 
 
 @jax.jit
