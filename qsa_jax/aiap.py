@@ -511,7 +511,7 @@ def _finish(mesh: Mesh, run_lam, rho, rho_t, mean_free: bool, exact: bool):
                    integrability_energy=_integrability_free_constant(mesh, lam, rho),
                    conformal_variance=_log_conformal_variance(mesh, run_lam),
                    poisson_residual=poisson_res)
-    spin_x = _integrate_lambda(mesh, run_lam, placement="area")[0] if exact else None
+    spin_x = integrate_lambda(mesh, run_lam)[0] if exact else None
     return lam, x, spin_x, metrics
 
 
@@ -1058,7 +1058,8 @@ class _GaussNewtonSystem:
         offset, apply, rhs = 0.0, self.hessian, -g
         if self.mean_free:
             _, u1, _, dropped = self.constant_curvature(u)
-            he = self.jtv(m * self._centre(u1)) / m.sum()  # H e (the misfit ignores constants)
+            # H e from J e (the misfit ignores constants): one back-substitution, not hessian's two
+            he = self.jtv(m * self._centre(u1)) / m.sum()
             k = float(m @ self._centre(u1)**2) / m.sum() + (max(dropped, 0.0) if augmented else 0)
             if not k > 0:
                 return False
