@@ -195,26 +195,41 @@ class SphereSolve:
         """Continue a converged state from target ``start`` to ``end`` along the straight line
         of vertex positions, halving the step where Newton does not converge (and doubling it
         after a success). False (at the last converged state) if the step falls below
-        ``min_step``."""
+        ``min_step``.
+
+        The first failure is followed by a probe at ``min_step``: where even that fails, the
+        halvings in between could not succeed either, and False comes at once (on spot: after
+        two attempts instead of nine)."""
         start, end = np.asarray(start, np.float64), np.asarray(end, np.float64)
-        t, h = 0.0, 1.0
-        while t < 1.0:
-            h = min(h, 1.0 - t)
+        t, h, probed = 0.0, 1.0, False
+
+        def attempt(t, h):
             saved = self._save()
             self.set_target((1 - t - h) * start + (t + h) * end)
             # points on the way only guide the next: solved to path_tol, the end to tol
             if self.solve(tol=tol if (t + h >= 1.0 and last) else path_tol,
-                           max_steps=max_steps):
-                t += h
-                h *= 2
+                          max_steps=max_steps):
                 if on_step is not None:
-                    on_step(t, h)
-            else:
-                self._restore(saved)
-                h /= 2
-                if h < min_step:
-                    self.set_target((1 - t) * start + t * end)
-                    return False
+                    on_step(t + h, h)
+                return True
+            self._restore(saved)
+            return False
+
+        while t < 1.0:
+            h = min(h, 1.0 - t)
+            if attempt(t, h):
+                t, h = t + h, 2 * h
+                continue
+            h /= 2
+            if not probed and h >= min_step and 1.0 - t > min_step:
+                probed = True
+                if not attempt(t, min_step):
+                    h = 0.0  # no step of at least min_step converges from here
+                else:
+                    t += min_step
+            if h < min_step:
+                self.set_target((1 - t) * start + t * end)
+                return False
         return True
 
 

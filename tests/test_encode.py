@@ -127,6 +127,21 @@ def test_exact_encoding_stall_is_a_named_error(bumpy_sphere):
         encode(mesh, sphere=sphere, tol=0.0)
 
 
+def test_stalled_continuation_gives_up_after_probing_the_smallest_step(bumpy_sphere):
+    # with one Newton step per attempt no attempt converges; each attempt is one step, so the
+    # state's step count is the number of attempts: the full step and the probe at min_step
+    # (a halving schedule from 1 to 1/256 would make nine)
+    mesh, sphere = bumpy_sphere
+    first = from_sphere(sphere, np.zeros(mesh.n_vertices))
+    state = _encode.SphereSolve(sphere.mesh, first.rho, first.lam, first.eigenvalue,
+                                first.vertices, centre=sphere.centre, radius=sphere.radius)
+    assert state.solve(tol=1e-8)
+    before = state.steps
+    reached = state.follow(np.asarray(first.vertices), np.asarray(mesh.vertices), max_steps=1,
+                           min_step=1.0 / 256)
+    assert not reached and state.steps - before == 2
+
+
 def test_gauss_newton_with_nonlinear_dense_rows():
     # callable constraints: F = x0 − x1 with the circle x0² + x1² = 2 as a dense row → (1, 1)
     import scipy.sparse as sp
