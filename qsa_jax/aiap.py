@@ -376,6 +376,11 @@ def isometric_distortion(source: Mesh, deformed) -> dict[str, float]:
     -------
     dict
 
+    Raises
+    ------
+    MeshError : ``deformed`` has another shape or other faces.
+    HealthError : a distortion is not finite (NaN/inf positions, degenerate faces).
+
     Example
     -------
     >>> isometric_distortion(mesh, 2.0 * mesh.vertices)["edge_mean"]  # doctest: +SKIP
@@ -389,7 +394,9 @@ def isometric_distortion(source: Mesh, deformed) -> dict[str, float]:
     out = {k: float(v) for k, v in _distortion(source, Mesh(x, source.topology, validate=False)).items()}
     bad = [k for k, v in out.items() if not np.isfinite(v)]
     if bad:
-        raise ValueError(f"distortion is not finite ({', '.join(bad)}): degenerate output mesh")
+        raise linalg.HealthError(f"distortion is not finite ({', '.join(bad)}): the deformed "
+                                 "mesh has NaN/inf vertices or degenerate (zero-area) faces; "
+                                 "check the positions passed as deformed")
     return out
 
 

@@ -137,6 +137,10 @@ def test_distortion_vanishes_for_similarities_and_not_otherwise(small):
     assert 0.02 < stretched["edge_mean"] < 0.2 and stretched["angle_mean_deg"] > 1.0
     with pytest.raises(MeshError):
         isometric_distortion(mesh, np.zeros((3, 3)))
+    bad = np.asarray(mesh.vertices).copy()
+    bad[0] = np.nan
+    with pytest.raises(linalg.HealthError, match="not finite"):
+        isometric_distortion(mesh, bad)
 
 
 # -- the AIAP solver ---------------------------------------------------------------------------
