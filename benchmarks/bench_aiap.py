@@ -76,6 +76,7 @@ def counted(fn):
     out = fn()
     seconds = time.perf_counter() - start
     c = linalg.counters()
+    counted.eigen_cache_hits = c["eigen_cache_hits"]  # eigensolves answered from an earlier call
     return out, seconds, c["factorizations"], c["solve_columns"]
 
 
@@ -141,16 +142,21 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
     """Every "potential" solver; ``max_steps`` caps the old ones (not the default)."""
     rows = []
     for solver in ("newton_cg", "lbfgs", "newton"):
-        aiap_spin_transform(source, rho, weight=weight, solver=solver, max_steps=1)  # compile
+        # compile, at other values: with ρ itself, the first counted run would be answered its
+        # first eigensolves from this call's cache (8 factorisations and 111 solves on the wolf
+        # instead of 11 and 126, as the 2026-12-18 runs before this fix reported)
+        aiap_spin_transform(source, np.asarray(rho) * (1 - 1e-7), weight=weight, solver=solver,
+                            max_steps=1)
         cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
         # the default solver: median wall time of PAIRS runs, each with ρ scaled by 1 + 1e-9 k
         # so that no eigensolve is answered from the cache of the run before, and each followed
         # by a plain spin: a pair's ratio is measured at one machine speed (it drifts within a
         # run), and their median is the drift-robust wall ratio; the slow old solvers once
-        runs, pairs = [], []
+        runs, pairs, hits = [], [], []
         for k in range(PAIRS if solver == "newton_cg" else 1):
             runs.append(counted(lambda k=k: aiap_spin_transform(
                 source, np.asarray(rho) * (1 + 1e-9 * k), weight=weight, solver=solver, **cap)))
+            hits.append(counted.eigen_cache_hits)
             if solver == "newton_cg":
                 _, unit, _, _ = counted(lambda k=k: jax.block_until_ready(spin_transform(
                     source, np.asarray(rho) * (1 + 1e-6 * (k + 7)), warm_start=False).vertices))
@@ -163,7 +169,7 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
                         evaluations=res.evaluations, seconds=wall, solver_seconds=res.seconds,
                         reason=res.reason, objective=res.objective,
                         rho_misfit=res.metrics["rho_misfit"], factorizations=factorizations,
-                        solve_columns=columns, **extra))
+                        solve_columns=columns, eigen_cache_hits=hits, **extra))
     return rows
 
 
@@ -251,11 +257,15 @@ def tradeoff_section(report, wolf, rho, t_plain, pairs=3):
     weights. Ratios per pair (one machine speed each), and their medians: against the cold
     solve at w = 10 (the default) and against the mean cold solve of the five weights."""
     weights = [3.0, 5.0, 10.0, 20.0, 30.0]
-    runs = []
+    runs, hits = [], []
     for k in range(pairs):
         r = np.asarray(rho) * (1 + 1e-9 * (k + 11))
         sweep = counted(lambda: aiap_tradeoff(wolf[0], r, weights, target=wolf[1]))
-        cold = [counted(lambda w=w: aiap_spin_transform(wolf[0], r, weight=w)) for w in weights]
+        hits.append(counted.eigen_cache_hits)
+        cold = []
+        for w in weights:
+            cold.append(counted(lambda w=w: aiap_spin_transform(wolf[0], r, weight=w)))
+            hits.append(counted.eigen_cache_hits)
         runs.append((sweep, cold))
     curve, total, factorizations, columns = runs[0][0]
     cold = runs[0][1]
@@ -268,7 +278,7 @@ def tradeoff_section(report, wolf, rho, t_plain, pairs=3):
     cold_distance = np.array([distance(x[0].vertices, wolf[1]) for x in cold])
     report["tradeoff"] = {
         **curve.to_dict(), "total_seconds": total, "factorizations": factorizations,
-        "solve_columns": columns, "pairs": pairs,
+        "solve_columns": columns, "pairs": pairs, "eigen_cache_hits": hits,
         "times_cold_w10_per_pair": by_pair, "times_cold_w10": float(np.median(by_pair)),
         "times_mean_cold_per_pair": by_mean, "times_mean_cold": float(np.median(by_mean)),
         "linear_algebra_times_cold_w10": la, "linear_algebra_times_mean_cold": la_mean,
