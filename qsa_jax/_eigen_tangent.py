@@ -229,18 +229,26 @@ def reusable_shift(gamma: float) -> float:
     return -(gamma - 0.5 * _REUSE * abs(gamma))
 
 
-def trial_shift(gamma: float, dgamma: float) -> float:
-    """``−σ`` for a trial eigensolve at ρ + δρ: σ below the linearised eigenvalue ``γ + δγ``
-    by half the predicted change (the neglected second-order term is smaller where the model
-    is trusted) and by at least 10⁻³ of it. Shift-invert then gains a factor
-    ``(γ′ − σ)/(γ₂′ − σ)`` a solve, and if ``0 < γ′ − σ ≤ 10⁻²γ′`` the trial's factor serves the
-    next :class:`EigenTangent`; a σ above the new γ′ is caught by the eigensolver (default
-    shift). Used by AIAP's and the fit's ``newton_cg`` trials.
+def trial_shift(gamma: float, dgamma: float, d2gamma: float | None = None) -> float:
+    """``−σ`` for a trial eigensolve at ρ + δρ: σ below the predicted eigenvalue. Shift-invert
+    then gains a factor ``(γ′ − σ)/(γ₂′ − σ)`` a solve, and if ``0 < γ′ − σ ≤ 10⁻²γ′`` the
+    trial's factor serves the next :class:`EigenTangent`; a σ above the new γ′ is caught by the
+    eigensolver (default shift). Used by AIAP's and the fit's ``newton_cg`` trials.
 
-    A small predicted change (margin within twice the reuse bound) gets a margin of ¾ of that
-    bound at most, so that the factor stays reusable."""
-    predicted = gamma + dgamma
-    margin = max(0.5 * abs(dgamma), 1e-3 * abs(predicted))
+    First order (``d2gamma`` None): σ below the linearised ``γ + δγ`` by half the predicted
+    change and by at least 10⁻³ of it. Second order (``d2gamma`` = the second derivative along
+    the step, :meth:`qsa_jax.aiap._GaussNewtonSystem.d2gamma`): σ below ``γ + δγ + ½d²γ`` by a
+    fifth of the second-order term and by at least 10⁻³ of it (on the wolf the prediction's
+    error is 0–7 % of that term, where the first-order one reaches 3 times δγ; docs/aiap.md).
+
+    A small margin (within twice the reuse bound) is capped at ¾ of that bound, so that the
+    factor stays reusable."""
+    if d2gamma is None:
+        predicted = gamma + dgamma
+        margin = max(0.5 * abs(dgamma), 1e-3 * abs(predicted))
+    else:
+        predicted = gamma + dgamma + 0.5 * d2gamma
+        margin = max(0.1 * abs(d2gamma), 1e-3 * abs(predicted))
     if margin <= 2 * _REUSE * abs(predicted):
         margin = min(margin, 0.75 * _REUSE * abs(predicted))
     return -(predicted - margin)

@@ -1019,6 +1019,7 @@ class _GaussNewtonSystem:
         self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, self.mass, "newton_cg",
                                     shift=shift)
         self.mesh, self.rho = mesh, jnp.asarray(rho)
+        self._faces, self._face_areas = np.asarray(mesh.faces), np.asarray(face_areas(mesh))
         self._constant = None
 
     def constant_curvature(self, u):
@@ -1120,6 +1121,18 @@ class _GaussNewtonSystem:
         """``δγ = λᵀ (B v)`` (Σ m|λ|² = 1), the first-order change of the eigenvalue."""
         return float(np.sum(self.lam.ravel() * (self.B @ v)))
 
+    def d2gamma(self, v, dlam) -> float:
+        """``d²γ`` along v: ``λᵀ E″[v] λ + 2 λᵀ E′[v] δλ`` with ``δλ = −K B v`` (:meth:`dlam`).
+
+        E is quadratic in ρ′ (Eq. 4.5, ``A = D − R(ρ′)``), so ``E″[v] = 2 R(v)†M_F R(v)`` and
+        ``λᵀE″[v]λ = 2 Σ_t A_t |Σ_{i∈t} v_i λ_i / 3|²``; the second term is ``2 (B v)ᵀ δλ``
+        (≤ 0: the eigenvector's turn lowers the eigenvalue). Cheap: δλ is the step's own.
+        """
+        faces = self._faces
+        corners = np.sum(v[faces][..., None] * self.lam[faces], axis=1) / 3.0  # (R(v)λ)_t
+        return float(2.0 * np.sum(self._face_areas * np.sum(corners**2, axis=1))
+                     + 2.0 * np.sum((self.B @ v) * np.asarray(dlam).ravel()))
+
     def jv(self, v):
         return 2.0 * np.sum(self.lam * self.dlam(v), axis=1) / self.lam2
 
@@ -1212,15 +1225,16 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
             break
         if lam_step is None:
             lam_step, dgamma = system.dlam(delta), system.dgamma(delta)
+        d2gamma = system.d2gamma(delta, lam_step)
         gamma = float(state["gamma"])
 
         def trial_at(a):
             # a trial whose shift lies too far below its eigenvalue for its factor to serve the
             # next K is solved loosely (enough to accept or reject it), and refined if accepted
-            shift = trial_shift(gamma, a * dgamma)
+            shift = trial_shift(gamma, a * dgamma, a * a * d2gamma)
             return evaluate(state["rho"] + a * jnp.asarray(delta),
                             jnp.asarray(system.lam + a * lam_step), shift,
-                            not reuses(gamma + a * dgamma, shift))
+                            not reuses(gamma + a * dgamma + 0.5 * a * a * d2gamma, shift))
         alpha, trial, tries = backtrack(trial_at, state["f"], 4, 0.25)
         evaluations += tries
         if trial["loose"] and trial["f"] < state["f"]:

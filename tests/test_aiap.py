@@ -533,6 +533,27 @@ def test_newton_cg_jacobian_matches_finite_differences(reduced):
     np.testing.assert_allclose(system.B @ v, np.asarray(de).ravel(), atol=1e-12 * np.abs(de).max())
 
 
+def test_eigenvalue_derivatives_along_a_step_match_dense_finite_differences(reduced):
+    """``dgamma`` and ``d2gamma`` (the trial shift's second-order prediction) against central
+    differences of the smallest eigenvalue of the dense pencil ``(E(ρ′ + αv), M_V)`` (SciPy)."""
+    mesh, rho, _, _, (values, lam, gamma), _ = reduced
+    m = np.asarray(geometry.vertex_areas(mesh))
+    system = aiap._GaussNewtonSystem(mesh, rho, lam, gamma, values, m, None, 2.0, True)
+    v = np.random.default_rng(5).standard_normal(mesh.n_vertices)
+    mass = np.diag(np.repeat(m, 4))
+
+    def smallest(a):
+        e = dense(dirac.spin_matrix(mesh, jnp.asarray(rho + a * v)))
+        return scipy.linalg.eigh(0.5 * (e + e.T), mass, eigvals_only=True, subset_by_index=[0, 0])[0]
+
+    h = 1e-3
+    g0, gp, gm = smallest(0.0), smallest(h), smallest(-h)
+    assert g0 == pytest.approx(float(gamma), rel=1e-9)
+    assert system.dgamma(v) == pytest.approx((gp - gm) / (2 * h), rel=1e-5)
+    second = (gp - 2 * g0 + gm) / h**2
+    assert system.d2gamma(v, system.dlam(v)) == pytest.approx(second, rel=1e-4)
+
+
 def test_constant_derivatives_match_autodiff(small):
     """``constant_derivatives``' closed forms of ``dE(ρ + t)x/dt`` and ``d²E(ρ + t)λ/dt²``
     against JAX's forward-mode derivatives of ``E(ρ + t)`` applied by ``spin_eigen_defect``."""
