@@ -239,7 +239,7 @@ def trial_shift(gamma: float, dgamma: float, d2gamma: float | None = None) -> fl
     change and by at least 10⁻³ of it. Second order (``d2gamma`` = the second derivative along
     the step, :meth:`qsa_jax.aiap._GaussNewtonSystem.d2gamma`): σ below ``γ + δγ + ½d²γ`` by a
     fifth of the second-order term and by at least 10⁻³ of it (on the wolf the prediction's
-    error is 0–7 % of that term, where the first-order one reaches 3 times δγ; docs/aiap.md).
+    error is 0–7 % of that term, where the first-order one reaches 5 times δγ; docs/aiap.md).
 
     A small margin (within twice the reuse bound) is capped at ¾ of that bound, so that the
     factor stays reusable."""
