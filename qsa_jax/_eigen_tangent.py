@@ -135,19 +135,16 @@ def constant_derivatives(mesh: Mesh, rho, lam, x):
     """Along ρ's constant, ``(E′x, E″λ)`` (each (V, 4)): ``E′ = dE(ρ + t)/dt`` and
     ``E″ = d²E(ρ + t)/dt² = 2R(1)†M_F R(1)`` at t = 0 (E is quadratic in t, Eq. 4.5).
 
-    With ``S_t(y) = Σ_{b∈t} y_b`` and the face residual r_t (Eq. 4.3),
-    ``(E′x)_a = −Σ_{t∋a} (A_t/3)[(d̄_ta − ρ_a/3) S_t(x) + r_t(x)]`` (:func:`rho_jacobian`
-    applied to the constant) and ``(E″λ)_a = (2/9) Σ_{t∋a} A_t S_t(λ)``.
+    ``E′x`` is :func:`_face_rho_jacobian` at x summed over ρ's corners (the constant), and with
+    ``S_t(y) = Σ_{b∈t} y_b``, ``(E″λ)_a = (2/9) Σ_{t∋a} A_t S_t(λ)``.
     """
-    area = face_areas(mesh)[:, None, None]
-    sx = jnp.sum(x[mesh.faces], axis=1)[:, None]  # (F, 1, 4)
-    term = (quat.multiply(quat.conjugate(dirac_face_blocks(mesh)), sx)
-            - (rho[mesh.faces][..., None] / 3.0) * sx + face_residual(mesh, x, rho)[:, None])
     scatter = lambda y: jax.ops.segment_sum(y.reshape(-1, 4), mesh.faces.reshape(-1),  # noqa: E731
                                             num_segments=mesh.n_vertices)
-    s_lam = jnp.sum(lam[mesh.faces], axis=1)[:, None]
-    return (scatter(-(area / 3.0) * term),
-            scatter(jnp.broadcast_to((2.0 / 9.0) * area * s_lam, term.shape)))
+    per_corner = _face_rho_jacobian(mesh, rho, x).sum(axis=2)  # (F, 3, 4)
+    s_lam = jnp.sum(lam[mesh.faces], axis=1)[:, None]  # (F, 1, 4)
+    area = face_areas(mesh)[:, None, None]
+    return (scatter(per_corner),
+            scatter(jnp.broadcast_to((2.0 / 9.0) * area * s_lam, per_corner.shape)))
 
 
 # Largest (γ − σ)/γ at which an eigensolve's factor of E − σm is reused for K: the error of K
@@ -229,6 +226,11 @@ def reusable_shift(gamma: float) -> float:
     return -(gamma - 0.5 * _REUSE * abs(gamma))
 
 
+def predicted_eigenvalue(gamma: float, dgamma: float, d2gamma: float | None = None) -> float:
+    """The eigenvalue after a step: ``γ + δγ``, or to second order ``γ + δγ + ½d²γ``."""
+    return gamma + dgamma + (0.0 if d2gamma is None else 0.5 * d2gamma)
+
+
 def trial_shift(gamma: float, dgamma: float, d2gamma: float | None = None) -> float:
     """``−σ`` for a trial eigensolve at ρ + δρ: σ below the predicted eigenvalue. Shift-invert
     then gains a factor ``(γ′ − σ)/(γ₂′ − σ)`` a solve, and if ``0 < γ′ − σ ≤ 10⁻²γ′`` the
@@ -243,12 +245,9 @@ def trial_shift(gamma: float, dgamma: float, d2gamma: float | None = None) -> fl
 
     A small margin (within twice the reuse bound) is capped at ¾ of that bound, so that the
     factor stays reusable."""
-    if d2gamma is None:
-        predicted = gamma + dgamma
-        margin = max(0.5 * abs(dgamma), 1e-3 * abs(predicted))
-    else:
-        predicted = gamma + dgamma + 0.5 * d2gamma
-        margin = max(0.1 * abs(d2gamma), 1e-3 * abs(predicted))
+    predicted = predicted_eigenvalue(gamma, dgamma, d2gamma)
+    change = 0.5 * abs(dgamma) if d2gamma is None else 0.1 * abs(d2gamma)
+    margin = max(change, 1e-3 * abs(predicted))
     if margin <= 2 * _REUSE * abs(predicted):
         margin = min(margin, 0.75 * _REUSE * abs(predicted))
     return -(predicted - margin)

@@ -221,13 +221,14 @@ class SphereSolve:
                 t, h = t + h, 2 * h
                 continue
             h /= 2
-            if not probed and h >= min_step and 1.0 - t > min_step:
+            stalled = h < min_step
+            if not (stalled or probed) and 1.0 - t > min_step:
                 probed = True
-                if not attempt(t, min_step):
-                    h = 0.0  # no step of at least min_step converges from here
-                else:
+                if attempt(t, min_step):
                     t += min_step
-            if h < min_step:
+                else:
+                    stalled = True  # no step of at least min_step converges from here
+            if stalled:
                 self.set_target((1 - t) * start + t * end)
                 return False
         return True

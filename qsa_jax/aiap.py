@@ -96,6 +96,7 @@ from ._eigen_tangent import (
     constant_derivatives,
     dirac_face_blocks as _dirac_face_blocks,
     face_residual as _face_residual,
+    predicted_eigenvalue,
     reusable_shift,
     reuses,
     rho_jacobian,
@@ -1019,7 +1020,6 @@ class _GaussNewtonSystem:
         self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, self.mass, "newton_cg",
                                     shift=shift)
         self.mesh, self.rho = mesh, jnp.asarray(rho)
-        self._faces, self._face_areas = np.asarray(mesh.faces), np.asarray(face_areas(mesh))
         self._constant = None
 
     def constant_curvature(self, u):
@@ -1128,9 +1128,9 @@ class _GaussNewtonSystem:
         ``λᵀE″[v]λ = 2 Σ_t A_t |Σ_{i∈t} v_i λ_i / 3|²``; the second term is ``2 (B v)ᵀ δλ``
         (≤ 0: the eigenvector's turn lowers the eigenvalue). Cheap: δλ is the step's own.
         """
-        faces = self._faces
+        faces = np.asarray(self.mesh.faces)
         corners = np.sum(v[faces][..., None] * self.lam[faces], axis=1) / 3.0  # (R(v)λ)_t
-        return float(2.0 * np.sum(self._face_areas * np.sum(corners**2, axis=1))
+        return float(2.0 * np.sum(np.asarray(face_areas(self.mesh)) * np.sum(corners**2, axis=1))
                      + 2.0 * np.sum((self.B @ v) * np.asarray(dlam).ravel()))
 
     def jv(self, v):
@@ -1234,7 +1234,8 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
             shift = trial_shift(gamma, a * dgamma, a * a * d2gamma)
             return evaluate(state["rho"] + a * jnp.asarray(delta),
                             jnp.asarray(system.lam + a * lam_step), shift,
-                            not reuses(gamma + a * dgamma + 0.5 * a * a * d2gamma, shift))
+                            not reuses(predicted_eigenvalue(gamma, a * dgamma, a * a * d2gamma),
+                                       shift))
         alpha, trial, tries = backtrack(trial_at, state["f"], 4, 0.25)
         evaluations += tries
         if trial["loose"] and trial["f"] < state["f"]:
