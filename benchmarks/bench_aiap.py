@@ -145,8 +145,10 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
         # compile, at other values: with ρ itself, the first counted run would be answered its
         # first eigensolves from this call's cache (8 factorisations and 111 solves on the wolf
         # instead of 11 and 126, as the 2026-12-18 runs before this fix reported)
+        # newton_cg runs its whole solve, so that no later step's path is compiled in the first
+        # counted run (with max_steps=1 it was: that run's pair was 16× against 9× for the rest)
         aiap_spin_transform(source, np.asarray(rho) * (1 - 1e-7), weight=weight, solver=solver,
-                            max_steps=1)
+                            max_steps=None if solver == "newton_cg" else 1)
         cap = {} if max_steps is None or solver == "newton_cg" else {"max_steps": max_steps}
         # the default solver: median wall time of PAIRS runs, each with ρ scaled by 1 + 1e-9 k
         # so that no eigensolve is answered from the cache of the run before, and each followed

@@ -30,6 +30,7 @@ from ._sparse_jacobian import VertexLocalJacobian
 from .geometry import face_areas
 from .linalg._cache import value_digest
 from .linalg._eigen import shifted_factor
+from .linalg._quaternion import right_j
 from .linalg._solve import host_factor as linalg_host_factor
 from .mesh import Mesh
 
@@ -179,11 +180,16 @@ class EigenTangent:
         self.V = mesh.n_vertices
         self.lam = np.asarray(lam)
         m = np.asarray(mass)
-        # the m-orthonormal basis λ·{1, i, j, k} of λ's span, and m times it
-        U = np.stack([np.asarray(quat.multiply(self.lam, q)).ravel() for q in np.eye(4)], 1)
-        U = U / np.sqrt(np.sum(m * np.sum(self.lam**2, axis=1)))
-        self._span = (U, np.repeat(m, 4)[:, None] * U)
+        # Everything below works in the complex form (linalg.quaternion_to_complex): λ's span
+        # {λs : s ∈ ℍ} is the complex span of λ and λj, and the factor solves in that form.
+        lam_c = linalg.quaternion_to_complex(self.lam)
+        m2 = np.repeat(m, 2)
+        U = np.stack([lam_c, right_j(lam_c)], 1) / np.sqrt(np.sum(m2 * np.abs(lam_c)**2))
+        self._span = (U, m2[:, None] * U)
+        self.lam_c = lam_c
         self.B = B
+        self._Bc = _complex_rows(self.V) @ sp.csr_matrix(B)  # B in the complex form (2V × n)
+        self._BcH = self._Bc.conj().T  # CSC: its products cost as much as CSR ones
         pattern = vertex_pattern(mesh.topology)
         # looked up at every use: the cache may have recycled the factor in between
         self._factor = None
@@ -198,20 +204,43 @@ class EigenTangent:
                                              key=value_digest(shifted))
             self._factor()
 
-    def k(self, x):
-        """``K x = Q (E − σ m)⁻¹ Qᵀ x`` (symmetric), x of shape (V, 4)."""
+    def k_complex(self, x):
+        """``K x = Q (E − σ m)⁻¹ Qᵀ x`` in the complex form (x of shape (2V,))."""
         U, mU = self._span
-        x = (x.ravel() - mU @ (U.T @ x.ravel())).reshape(-1, 4)  # Qᵀ
-        y = linalg.complex_to_quaternion(self._factor().solve(linalg.quaternion_to_complex(x)))
-        return (y.ravel() - U @ (mU.T @ y.ravel())).reshape(-1, 4)  # Q
+        y = self._factor().solve(x - mU @ (U.conj().T @ x))  # Qᵀ
+        return y - U @ (mU.conj().T @ y)  # Q
+
+    def k(self, x):
+        """``K x`` (symmetric), x of shape (V, 4)."""
+        return linalg.complex_to_quaternion(self.k_complex(linalg.quaternion_to_complex(
+            np.asarray(x).reshape(-1, 4))))
+
+    def dlam_complex(self, v):
+        """``δλ = −K B v`` in the complex form (2V,)."""
+        return -self.k_complex(self._Bc @ v)
 
     def dlam(self, v):
         """``δλ = −K B v`` (V, 4)."""
-        return -self.k((self.B @ v).reshape(self.V, 4))
+        return linalg.complex_to_quaternion(self.dlam_complex(v))
+
+    def dlam_adjoint_complex(self, w):
+        """``−Bᵀ K w`` for w in the complex form (2V,): real inner products are the real parts
+        of complex ones, so ``Bᵀ y = Re(B_cᴴ y_c)``."""
+        return -(self._BcH @ self.k_complex(w)).real
 
     def dlam_adjoint(self, w):
         """``−Bᵀ K w``, the adjoint of :meth:`dlam` (w of shape (V, 4))."""
-        return -(self.B.T @ self.k(np.asarray(w).reshape(self.V, 4)).ravel())
+        return self.dlam_adjoint_complex(linalg.quaternion_to_complex(np.asarray(w).reshape(-1, 4)))
+
+
+@functools.lru_cache(maxsize=8)
+def _complex_rows(V: int) -> sp.csr_matrix:
+    """The complex form as a sparse map from quaternion rows ``4i + k`` to complex rows
+    ``(2i, 2i + 1)``: ``(w + x i, y − z i)`` (:func:`linalg.quaternion_to_complex`)."""
+    rows = np.repeat(np.arange(2 * V), 2)
+    cols = np.arange(4 * V)
+    vals = np.tile([1.0, 1j, 1.0, -1j], V)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(2 * V, 4 * V))
 
 
 def reuses(gamma: float, shift: float) -> bool:

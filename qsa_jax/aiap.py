@@ -999,6 +999,13 @@ def _eigen_state(mesh: Mesh, rho, mass, x0, shift, tol: float = 1e-10):
     return values, lam, gamma, jnp.log(jnp.sum(lam**2, axis=1)), info.residual
 
 
+@jax.jit
+def _d2gamma_curvature(mesh: Mesh, v, lam):
+    """``λᵀE″[v]λ = 2 Σ_t A_t |Σ_{i∈t} v_i λ_i / 3|²`` (E quadratic in ρ, Eq. 4.5)."""
+    corners = jnp.sum(v[mesh.faces][..., None] * lam[mesh.faces], axis=1) / 3.0  # (R(v)λ)_t
+    return 2.0 * jnp.sum(face_areas(mesh) * jnp.sum(corners**2, axis=1))
+
+
 class _GaussNewtonSystem:
     """The Gauss–Newton matrix of (P) at ρ′, matrix-free, on the host.
 
@@ -1019,6 +1026,7 @@ class _GaussNewtonSystem:
         self.B = rho_jacobian(mesh, rho, lam)
         self.tangent = EigenTangent(mesh, lam, values, gamma, self.B, self.mass, "newton_cg",
                                     shift=shift)
+        self._lam_c_conj = self.tangent.lam_c.conj()
         self.mesh, self.rho = mesh, jnp.asarray(rho)
         self._constant = None
 
@@ -1128,16 +1136,17 @@ class _GaussNewtonSystem:
         ``λᵀE″[v]λ = 2 Σ_t A_t |Σ_{i∈t} v_i λ_i / 3|²``; the second term is ``2 (B v)ᵀ δλ``
         (≤ 0: the eigenvector's turn lowers the eigenvalue). Cheap: δλ is the step's own.
         """
-        faces = np.asarray(self.mesh.faces)
-        corners = np.sum(v[faces][..., None] * self.lam[faces], axis=1) / 3.0  # (R(v)λ)_t
-        return float(2.0 * np.sum(np.asarray(face_areas(self.mesh)) * np.sum(corners**2, axis=1))
+        return float(_d2gamma_curvature(self.mesh, jnp.asarray(v), jnp.asarray(self.lam))
                      + 2.0 * np.sum((self.B @ v) * np.asarray(dlam).ravel()))
 
     def jv(self, v):
-        return 2.0 * np.sum(self.lam * self.dlam(v), axis=1) / self.lam2
+        # ⟨λ_i, δλ_i⟩ in the complex form: the real part of conj(λ_c) δλ_c over vertex i's pair
+        inner = (self._lam_c_conj * self.tangent.dlam_complex(v)).real.reshape(-1, 2).sum(axis=1)
+        return 2.0 * inner / self.lam2
 
     def jtv(self, y):
-        return self.tangent.dlam_adjoint((2.0 * y / self.lam2)[:, None] * self.lam)
+        return self.tangent.dlam_adjoint_complex(np.repeat(2.0 * y / self.lam2, 2)
+                                                 * self.tangent.lam_c)
 
     def _centre(self, x):
         return x - self.mass @ x / self.mass.sum()

@@ -720,7 +720,9 @@ def test_newton_cg_continues_from_a_result(small):
                                     jnp.zeros((mesh.n_vertices, 4)), np.nan)[2])
     assert first.shift is not None and 0 < gamma + first.shift <= 1e-2 * gamma
     more = aiap_spin_transform(mesh, rho, weight=3.0, init=first)
-    assert more.objective <= first.objective
+    # no worse; where it stops at once, its objective is first.rho's by another eigensolve (from
+    # another start vector), equal only to rounding
+    assert more.objective <= first.objective * (1 + 1e-12)
     other = Mesh(*icosphere(1))
     with pytest.raises(ValueError, match="vertices"):
         aiap_spin_transform(other, np.zeros(other.n_vertices), init=first)

@@ -16,7 +16,7 @@ Policy
   ``per_structure`` analyses in all (one if only one set of values is alive at a
   time), never one per call.  Factors are large (tens of MB at V ~ 40k), hence
   the small defaults.
-* Value digests are ``hashlib.blake2b`` of the raw input bytes, so a cache hit
+* Value digests are ``hashlib.sha256`` of the raw input bytes, so a cache hit
   skips even the assembly of the matrix.
 * :func:`smallest_eigenpair` keeps (on the host back ends) the last converged
   eigenpairs (LRU of 4, keyed by the problem and the digest of its inputs: an
@@ -81,8 +81,9 @@ def reset_counters() -> None:
 
 
 def value_digest(*arrays) -> str:
-    """blake2b digest of the dtype, shape and bytes of ``arrays``."""
-    h = hashlib.blake2b(digest_size=16)
+    """SHA-256 digest of the dtype, shape and bytes of ``arrays`` (hardware-accelerated on
+    current CPUs, about twice blake2b's speed: digests run at every eigensolve)."""
+    h = hashlib.sha256()
     for a in arrays:
         a = np.ascontiguousarray(a)
         h.update(f"{a.dtype.str}{a.shape}".encode())

@@ -251,8 +251,9 @@ def lanczos(matvec: Callable, mvec, precond: Callable, y0, *, tol, max_iter: int
     n = y0.shape[0]
     max_basis = int(min(max_basis, n))
     keep = int(max(1, min(keep, max_basis - 1)))
-    v = np.zeros((n, max_basis), complex, order="F")
-    ev = np.zeros((n, max_basis), complex, order="F")
+    # only the first k columns are ever read: empty, not zeroed (2.8 MB each at V = 4.3k)
+    v = np.empty((n, max_basis), complex, order="F")
+    ev = np.empty((n, max_basis), complex, order="F")
     h = np.zeros((max_basis, max_basis), complex)
     k = 0
 
