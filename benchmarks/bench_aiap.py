@@ -54,6 +54,7 @@ from qsa_jax.fit import half_density_potential, shape_distance
 from qsa_jax._patterns import vertex_pattern
 from qsa_jax.dirac import spin_matrix_blocks
 from qsa_jax.geometry import vertex_areas
+from qsa_jax.linalg._cache import EIGEN
 from qsa_jax.linalg._eigen import shifted_factor
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,6 +78,7 @@ def counted(fn):
     seconds = time.perf_counter() - start
     c = linalg.counters()
     counted.eigen_cache_hits = c["eigen_cache_hits"]  # eigensolves answered from an earlier call
+    counted.warm_starts = c["warm_starts"]  # eigensolves started from an earlier call's vector
     return out, seconds, c["factorizations"], c["solve_columns"]
 
 
@@ -154,11 +156,18 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
         # so that no eigensolve is answered from the cache of the run before, and each followed
         # by a plain spin: a pair's ratio is measured at one machine speed (it drifts within a
         # run), and their median is the drift-robust wall ratio; the slow old solvers once
-        runs, pairs, hits = [], [], []
+        # Each run starts without the eigensolver's memory of earlier calls, as the plain spin
+        # (warm_start=False) does: else runs 2–5 warm-start their first eigensolve from the plain
+        # spin just before them (nearly the same ρ: its eigenvector, and its factor as the
+        # preconditioner), one factorisation and 4–8 solves fewer than a cold solve (9 / 111–115
+        # against 10 / 119 on the wolf), which the runs of 2026-12-18 before 18:10 did.
+        runs, pairs, hits, warm = [], [], [], []
         for k in range(PAIRS if solver == "newton_cg" else 1):
+            EIGEN.clear()
             runs.append(counted(lambda k=k: aiap_spin_transform(
                 source, np.asarray(rho) * (1 + 1e-9 * k), weight=weight, solver=solver, **cap)))
             hits.append(counted.eigen_cache_hits)
+            warm.append(counted.warm_starts)
             if solver == "newton_cg":
                 _, unit, _, _ = counted(lambda k=k: jax.block_until_ready(spin_transform(
                     source, np.asarray(rho) * (1 + 1e-6 * (k + 7)), warm_start=False).vertices))
@@ -171,7 +180,7 @@ def solvers(source, rho, target, t_plain, max_steps=None, weight=10.0):
                         evaluations=res.evaluations, seconds=wall, solver_seconds=res.seconds,
                         reason=res.reason, objective=res.objective,
                         rho_misfit=res.metrics["rho_misfit"], factorizations=factorizations,
-                        solve_columns=columns, eigen_cache_hits=hits, **extra))
+                        solve_columns=columns, eigen_cache_hits=hits, warm_starts=warm, **extra))
     return rows
 
 
