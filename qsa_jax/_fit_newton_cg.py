@@ -41,6 +41,7 @@ from ._newton import backtrack, trust_update
 from .dirac import spin_matrix_blocks
 from .fit import _AlignedOutcome, _pairs_residual, _Pairs, _TrueObjective
 from .geometry import face_areas, vertex_areas
+from .linalg._blas import limited
 from .mesh import Mesh
 from .spin import CONVENTIONS, integrate_lambda, normalize_rho, spin_transform
 
@@ -152,6 +153,7 @@ def _options(spin_options) -> dict:
                 backend=spin_options.get("backend"))
 
 
+@limited()  # many small BLAS calls outside linalg's callbacks (docs/numerics.md, "BLAS threads")
 def reduced_gauss_newton(source: Mesh, rho0, pairs: _Pairs, *, regularizer=None,
                          gradient_tol: float, g0: float, max_steps: int = 100,
                          cg_max_steps: int = 100, on_step=None, shifted_trials: bool = True,

@@ -104,6 +104,7 @@ from ._eigen_tangent import (
     truncated_cg,
 )
 from ._sparse_jacobian import VertexLocalJacobian
+from .linalg._blas import limited
 from ._options import Progress, progress_callback, renamed
 from ._patterns import diagonal_entries as _diagonal_entries, scalar_pattern, vertex_pattern
 from .dirac import check_rho, spin_matrix_blocks
@@ -1164,6 +1165,9 @@ class _GaussNewtonSystem:
         return self.jtv(m * self._centre(self.jv(v))) / m.sum() + self.c * m * (pv + mu * v)
 
 
+# its CG and tangent maps make many small BLAS calls outside qsa_jax.linalg's host callbacks:
+# single-threaded OpenBLAS as inside them (docs/numerics.md, "BLAS threads")
+@limited()
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
                                progress, start_shift=None, certify_first=False):
     """Levenberg–Marquardt on (P) in ρ′ alone: each step a truncated (Steihaug–Toint) CG on the
