@@ -185,7 +185,8 @@ class EigenTangent:
         lam_c = linalg.quaternion_to_complex(self.lam)
         m2 = np.repeat(m, 2)
         U = np.stack([lam_c, right_j(lam_c)], 1) / np.sqrt(np.sum(m2 * np.abs(lam_c)**2))
-        self._span = (U, m2[:, None] * U)
+        mU = m2[:, None] * U
+        self._span = (U, mU, U.conj().T.copy(), mU.conj().T.copy())  # with their adjoints
         self.lam_c = lam_c
         self.B = B
         self._Bc = _complex_rows(self.V) @ sp.csr_matrix(B)  # B in the complex form (2V × n)
@@ -206,9 +207,9 @@ class EigenTangent:
 
     def k_complex(self, x):
         """``K x = Q (E − σ m)⁻¹ Qᵀ x`` in the complex form (x of shape (2V,))."""
-        U, mU = self._span
-        y = self._factor().solve(x - mU @ (U.conj().T @ x))  # Qᵀ
-        return y - U @ (mU.conj().T @ y)  # Q
+        U, mU, UH, mUH = self._span
+        y = self._factor().solve(x - mU @ (UH @ x))  # Qᵀ
+        return y - U @ (mUH @ y)  # Q
 
     def k(self, x):
         """``K x`` (symmetric), x of shape (V, 4)."""

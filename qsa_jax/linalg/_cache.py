@@ -82,7 +82,7 @@ def reset_counters() -> None:
 
 def value_digest(*arrays) -> str:
     """SHA-256 digest of the dtype, shape and bytes of ``arrays`` (hardware-accelerated on
-    current CPUs, about twice blake2b's speed: digests run at every eigensolve)."""
+    current CPUs: digests run at every eigensolve; docs/aiap.md has the timing)."""
     h = hashlib.sha256()
     for a in arrays:
         a = np.ascontiguousarray(a)
