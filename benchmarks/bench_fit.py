@@ -103,7 +103,7 @@ def adam(source, target, tol, budget_s, lr):
         rho = optax.apply_updates(rho, updates)
     return dict(solver="adam (baseline)", steps=steps, evaluations=steps,
                 seconds=time.perf_counter() - start, distance=best, reached=best <= tol,
-                milestones=milestones(history))
+                milestones=milestones(history), history=history)
 
 
 OTHER_FACES = ("spot_remesh", "spot_cloud", "ico_blub")
@@ -111,10 +111,10 @@ MILESTONES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 STEPS = {"newton": 20, "levenberg_marquardt": 20, "gauss_newton": 8, "bfgs": 60}
 
 
-def milestones(history):
+def milestones(history, marks=MILESTONES):
     """Seconds until the distance sqrt(2·loss) first fell to each milestone (None if never)."""
     out = {}
-    for m in MILESTONES:
+    for m in marks:
         hit = [s for _, s, loss in history if np.sqrt(2 * loss) <= m]
         out[f"{m:.0e}"] = hit[0] if hit else None
     return out
@@ -129,6 +129,63 @@ def run_solver(source, target, solver, tol, max_steps):
     return dict(solver=solver, steps=fit.steps, evaluations=len(fit.history), seconds=seconds,
                 distance=fit.distance, reached=fit.distance <= tol, converged=fit.converged,
                 milestones=milestones(fit.history))
+
+
+LARGE_MARKS = (1e-4, 1e-6, 1e-8, 1e-10)
+
+
+def large_round_trip(adam_lr=0.05, lm_steps=2):
+    """The 13.9k-vertex round trip: the closed bunny loop-subdivided once (trimesh), unit radius
+    (max |v − mean| = 1), ρ = 2.5 sin(2.5x) cos(2y + 0.5z), the target its default spin
+    transformation. The library's default fit first, as a user's first call (its compilation
+    included), then a second fit of another ρ (0.8 ρ) in the same process; baselines in the
+    same run: optax Adam for as long as the first fit took, Levenberg–Marquardt alone for
+    ``lm_steps`` steps, and one plain spin transformation as the unit."""
+    import trimesh
+
+    bunny = qsa.load_mesh(DATA / "stanford_bunny_closed.off")
+    v, f = trimesh.remesh.subdivide_loop(np.asarray(bunny.vertices), np.asarray(bunny.faces),
+                                         iterations=1)
+    v = v - v.mean(0)
+    source = qsa.Mesh(v / np.linalg.norm(v, axis=1).max(), f)
+    x, y, z = np.asarray(source.vertices).T
+    rho = 2.5 * np.sin(2.5 * x) * np.cos(2 * y + 0.5 * z)
+    results = {**machine(), "V": source.n_vertices, "rho_range": [float(rho.min()), float(rho.max())],
+               "rows": []}
+    print(f"machine {machine()}\n13.9k round trip: V={source.n_vertices}, ρ in "
+          f"[{rho.min():.2f}, {rho.max():.2f}]", flush=True)
+    targets = [qsa.spin_transform(source, r).mesh for r in (rho, 0.8 * rho)]
+    start = time.perf_counter()
+    qsa.spin_transform(source, 0.9 * rho, warm_start=False).vertices.block_until_ready()
+    unit_s = time.perf_counter() - start
+    rows = []
+    for label, target in (("library, first call", targets[0]), ("library, again (0.8 ρ)", targets[1])):
+        start = time.perf_counter()
+        fit = qsa.fit_curvature_potential(source, target)
+        seconds = time.perf_counter() - start
+        rows.append(dict(solver=label, steps=fit.steps, seconds=seconds, distance=fit.distance,
+                         fit_solver=fit.solver, milestones=milestones(fit.history, LARGE_MARKS)))
+    rows.append(adam(source, targets[0], 1e-10, rows[0]["seconds"], lr=adam_lr))
+    rows[-1]["milestones"] = milestones([(0, s, loss) for _, s, loss in rows[-1].pop("history")],
+                                        LARGE_MARKS)
+    start = time.perf_counter()
+    fit = qsa.fit_curvature_potential(source, targets[0], newton=False, max_steps=lm_steps,
+                                      solver="levenberg_marquardt")
+    rows.append(dict(solver=f"levenberg_marquardt ({lm_steps} steps)", steps=fit.steps,
+                     seconds=time.perf_counter() - start, distance=fit.distance,
+                     milestones=milestones(fit.history, LARGE_MARKS)))
+    keys = [f"{m:.0e}" for m in LARGE_MARKS]
+    print(f"plain spin transformation (the unit): {unit_s:.2f}s")
+    print(f"{'solver':28s} {'steps':>5s} {'seconds':>8s} {'× spin':>7s} {'distance':>9s} | "
+          + " ".join(f"{'t(' + k + ')':>9s}" for k in keys))
+    fmt = lambda v, f: "—" if v is None else format(v, f)  # noqa: E731
+    for r in rows:
+        r["times_spin"] = r["seconds"] / unit_s
+        print(f"{r['solver']:28s} {r['steps']:5d} {r['seconds']:8.1f} {r['times_spin']:7.1f} "
+              f"{r['distance']:9.2e} | " + " ".join(f"{fmt(r['milestones'][k], '.1f'):>9s}"
+                                                   for k in keys))
+    results.update(rows=rows, unit_seconds=unit_s, load_end=os.getloadavg())
+    print(f"load at the end {os.getloadavg()}; wrote {write_results('bench_fit_large.json', results)}")
 
 
 def unreachable_case(name):
@@ -407,7 +464,11 @@ def main():
     p.add_argument("--baseline-steps", type=int, default=60, help="BFGS steps (--other-faces)")
     p.add_argument("--results",
                    help="JSON file name in benchmarks/results/ (--other-faces, --unreachable)")
+    p.add_argument("--large", action="store_true",
+                   help="the 13.9k-vertex round trip (subdivided bunny), first call included")
     args = p.parse_args()
+    if args.large:
+        return large_round_trip()
     if args.other_faces:
         cases = [c for c in args.cases if c in OTHER_FACES] or list(OTHER_FACES)
         return run_other_faces(cases, args.budget, args.max_steps, args.baseline_steps,
@@ -429,6 +490,7 @@ def main():
         qsa.spin_transform(source, np.zeros(source.n_vertices)).vertices.block_until_ready()
         _joint_newton(source, target.vertices, np.zeros(source.n_vertices), max_steps=1)
         rows = [adam(source, target, args.tol, args.adam_budget * scale, lr=0.05)]
+        rows[0].pop("history")
         for solver, steps in STEPS.items():
             rows.append(run_solver(source, target, solver, args.tol, max(2, int(steps * scale))))
         base = rows[0]["milestones"]

@@ -74,6 +74,7 @@ each solve warm-started from the previous one.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -105,6 +106,7 @@ from ._eigen_tangent import (
 )
 from ._sparse_jacobian import VertexLocalJacobian
 from .linalg._blas import limited
+from .linalg._cache import value_digest
 from ._options import Progress, progress_callback, renamed
 from ._patterns import diagonal_entries as _diagonal_entries, scalar_pattern, vertex_pattern
 from .dirac import check_rho, spin_matrix_blocks
@@ -687,7 +689,7 @@ def aiap_spin_transform(
     mean_free = normalize == "mean"
     rho_t = normalize_rho(mesh, check_rho(mesh, rho_target), normalize=normalize)
     weight = float(weight)
-    start_shift, certify_first = None, False
+    start_shift, certify_first, continued = None, False, None
     if isinstance(init, AIAPResult):  # continue a previous solve
         if init.vertices.shape != mesh.vertices.shape:
             raise ValueError(f"init is a result for {init.vertices.shape[0]} vertices, the mesh "
@@ -695,6 +697,8 @@ def aiap_spin_transform(
         start_shift = init.shift if init.solver == solver == "newton_cg" else None
         # the same problem continued: its optimum may be reached already (a new weight moves it)
         certify_first = start_shift is not None and init.weight == weight
+        if start_shift is not None:
+            continued = _LAST_END.get(_end_key(mesh, init.rho, mean_free))
         init = init.lam if formulation == "sphere" else init.rho
     if formulation == "sphere":
         lam0 = _initial_lambda(mesh, init, rho_t)
@@ -717,7 +721,10 @@ def aiap_spin_transform(
                                  "eigensolves (tol 1e-10)")
             run = _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                              int(max_steps), _CG_TOL, progress, start_shift,
-                                             certify_first)
+                                             certify_first, continued)
+            _LAST_END.clear()
+            if run["end"] is not None:
+                _LAST_END[_end_key(mesh, run["rho"], mean_free)] = run["end"]
         elif solver == "newton":
             run = _solve_potential_newton(mesh, rho_t, rho0, weight, mean_free, float(tol),
                                           int(max_steps), float(eigen_weight), options, progress)
@@ -746,6 +753,17 @@ def aiap_spin_transform(
         reason=run["reason"], metrics=metrics, history=run["history"],
         seconds=float(run["seconds"]), spin_vertices=spin_x if exact else run.get("spin_vertices"),
         shift=run.get("shift"), topology=mesh.topology)
+
+
+# The end of the last "newton_cg" solve, where it built its Gauss–Newton system at its final ρ′:
+# (state, system). A solve continued from that result (init=, as aiap_tradeoff does between
+# weights) starts from them instead of a new eigensolve and Jacobian at the same ρ′.
+_LAST_END: dict = {}
+
+
+def _end_key(mesh: Mesh, rho, mean_free: bool) -> str:
+    return value_digest(np.asarray(mesh.vertices), np.asarray(mesh.faces),
+                               np.asarray(rho), np.asarray(mean_free))
 
 
 @jax.jit
@@ -1029,7 +1047,14 @@ class _GaussNewtonSystem:
                                     shift=shift)
         self._lam_c_conj = self.tangent.lam_c.conj()
         self.mesh, self.rho = mesh, jnp.asarray(rho)
-        self._constant = None
+        self._constant = self._misfit_free = None
+
+    def at_weight(self, c: float) -> "_GaussNewtonSystem":
+        """This point's system for another misfit weight c: J, K and the constant's
+        curvature depend on ρ′ alone, so they are shared, not rebuilt."""
+        other = copy.copy(self)
+        other.c = c
+        return other
 
     def constant_curvature(self, u):
         """Along ρ′'s constant ``e``: ``(δλ, J e, δγ, dropped)`` with ``dropped`` the term
@@ -1156,7 +1181,9 @@ class _GaussNewtonSystem:
         """Half the gradient of (P): ``Jᵀ M P u / Σm + c M Π z``, ``z = ρ′ − ρ``."""
         m = self.mass
         z = self._centre(z) if self.mean_free else z
-        return self.jtv(m * self._centre(np.asarray(u))) / m.sum() + self.c * m * z
+        if self._misfit_free is None:  # the weight-free part, shared by at_weight's copies
+            self._misfit_free = self.jtv(m * self._centre(np.asarray(u))) / m.sum()
+        return self._misfit_free + self.c * m * z
 
     def hessian(self, v, mu: float = 0.0):
         """``(JᵀMPJ/Σm + c ΠᵀM_VΠ + μ c M_V) v``."""
@@ -1169,11 +1196,14 @@ class _GaussNewtonSystem:
 # single-threaded OpenBLAS as inside them (docs/numerics.md, "BLAS threads")
 @limited()
 def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_steps, cg_tol,
-                               progress, start_shift=None, certify_first=False):
+                               progress, start_shift=None, certify_first=False, continued=None):
     """Levenberg–Marquardt on (P) in ρ′ alone: each step a truncated (Steihaug–Toint) CG on the
     Gauss–Newton system (Jacobian of log|λ|² by implicit differentiation), every trial an exact
     eigensolve started from the linearised eigenvector and shift-inverted just below the
-    linearised γ, whose factor of ``E − σM_V`` then serves the next step's Jacobian."""
+    linearised γ, whose factor of ``E − σM_V`` then serves the next step's Jacobian.
+
+    ``continued``: the ``end`` of a solve this one continues at ρ0, ``(state, system)``: its
+    eigenpair and Gauss–Newton system, which depend on ρ′ alone, serve at this weight too."""
     start = time.perf_counter()
     m = vertex_areas(mesh)
     mass = np.asarray(m)
@@ -1198,8 +1228,13 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         return dict(rho=rho, values=values, lam=lam, gamma=gamma, u=u, f=f, energy=energy,
                     misfit=misfit, shift=shift, loose=loose)
 
-    # the eigensolver's own warm start, if any, and the factor of the solve this one continues
-    state = evaluate(jnp.asarray(rho0), None, start_shift)
+    carried = None
+    if continued is not None:  # the same ρ′: only f, which depends on the weight, is new
+        state, carried = continued[0], continued[1].at_weight(c)
+        state = dict(state, **dict(zip(("f", "energy", "misfit"),
+                                       objective(state["rho"], state["u"]))))
+    else:  # the eigensolver's own warm start, if any, and the factor of the solve continued
+        state = evaluate(jnp.asarray(rho0), None, start_shift)
     history = [(0, time.perf_counter() - start, state["f"])]
     if progress:
         progress(Progress("aiap", "step", step=0, seconds=history[-1][1], value=state["f"]))
@@ -1207,9 +1242,11 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
     radius = float(np.sqrt(ref)) if ref > 0 else 1.0
     mu, reason, steps, evaluations, cg_total = 1e-3, "max_steps", 0, 1, 0
     local = certify_first
+    end = None  # (state, its system) where the loop stops at a state it built the system of
     for steps in range(1, max_steps + 1):
-        system = _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
-                                    state["values"], m, state["shift"], c, mean_free)
+        system = carried or _GaussNewtonSystem(mesh, state["rho"], state["lam"], state["gamma"],
+                                               state["values"], m, state["shift"], c, mean_free)
+        carried, end = None, (state, system)
         g = system.gradient(state["u"], np.asarray(state["rho"] - rho_t))
         # near an optimum, a bound on what is left often spares the CG that would confirm it
         if local and system.nothing_left(state["u"], g, mean_free, tol * state["f"]):
@@ -1259,7 +1296,7 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
         ratio = (state["f"] - trial["f"]) / max(predicted, 1e-300) if alpha == 1.0 else 0.0
         mu, radius = trust_update(ratio, alpha, norm, mu, radius)
         decrease = (state["f"] - trial["f"]) / max(abs(state["f"]), 1e-300)
-        state = trial
+        state, end = trial, None
         history.append((steps, time.perf_counter() - start, state["f"]))
         if progress:
             progress(Progress("aiap", "step", step=steps, seconds=history[-1][1], value=state["f"]))
@@ -1270,7 +1307,8 @@ def _solve_potential_newton_cg(mesh, rho_t, rho0, weight, mean_free, tol, max_st
     return dict(lam=state["lam"], rho=state["rho"], objective=state["f"], energy=state["energy"],
                 misfit=state["misfit"], iterations=steps, evaluations=evaluations,
                 converged=reason in ("energy", "line_search"), reason=reason, history=history,
-                seconds=time.perf_counter() - start, cg_steps=cg_total, shift=state["shift"])
+                seconds=time.perf_counter() - start, cg_steps=cg_total, shift=state["shift"],
+                end=end)
 
 
 def _solve_sphere(mesh, rho_t, lam, weight, mean_free, ftol, gtol, atol, max_iter, mem,

@@ -44,7 +44,7 @@ import scipy.sparse as sp
 
 from . import linalg
 from . import quaternion as quat
-from .dirac import check_rho
+from .dirac import check_rho, spin_matrix_blocks
 from ._descent import DampedGaussNewtonDescent, TruncatedCG, _identity, _LevenbergMarquardt
 from ._options import Progress, moved, progress_callback, renamed
 from .geometry import (
@@ -63,10 +63,10 @@ from .geometry import (
 )
 from ._newton import (DampedNormalEquations, backtrack, constrained_gauss_newton,
                       eigen_row_norm, spin_eigen_defect)
-from ._sparse_jacobian import VertexLocalJacobian
+from ._eigen_tangent import rho_jacobian
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
 from .spin import (CONVENTIONS, poisson_rhs, scale_to_poisson_target, spin_transform,
-                   transform_edges)
+                   transform_edges, transformed_edge_jacobian)
 
 __all__ = [
     "FitResult",
@@ -633,21 +633,41 @@ def _spin_equations(rho, lam, gamma, source: Mesh, rhs_target, mass, eig_mass, s
 
 
 @jax.jit
-def _equations_in_rho(rho, lam, gamma, *args):
-    return _spin_equations(rho[:, 0], lam, gamma, *args)
-
-
-@jax.jit
-def _equations_in_lam(lam, rho, gamma, *args):
+def _equations(lam, rho, gamma, *args):
     return _spin_equations(rho, lam, gamma, *args)
+
+
+@functools.partial(jax.jit, static_argnames="rho_on")
+def _local_blocks(rho, lam, gamma, source: Mesh, mass, eig_mass, scales, rho_on: str):
+    """The λ- and γ-columns of :func:`_spin_equations`' Jacobian, exact and local: the shape
+    rows' ``∂b_a/∂λ`` per edge ``a → b`` (±w ∂ẽ/∂λ, Eqs. 4.6–4.7; (E, 4, 3, 4) for the row/column
+    pairs (a, a), (a, b), (b, a), (b, b)), the eigen rows' ``L(E_ij) − γ m_i δ_ij`` per pattern
+    entry (E is linear in λ: its blocks' real form, Eq. 4.1) and their γ-column ``−m λ``, each
+    row divided by √M_i and scaled as its block."""
+    t = source.topology
+    inv_root = 1.0 / jnp.sqrt(mass)
+    a, b = t.edges[:, 0], t.edges[:, 1]
+    w = cotan_weights(source)[:, None, None, None]
+    d = transformed_edge_jacobian(source, lam)  # (E, 2, 3, 4): ∂ẽ/∂λ_a, ∂ẽ/∂λ_b
+    sign = jnp.array([-1.0, -1.0, 1.0, 1.0])[None, :, None, None]
+    row_scale = (scales[0] * inv_root[jnp.stack([a, a, b, b], 1)])[..., None, None]
+    shape = sign * w * jnp.concatenate([d, d], axis=1) * row_scale
+    i = t.pattern_rows
+    diagonal = jnp.asarray(i == t.pattern_cols)[:, None, None] * jnp.eye(4)
+    blocks = (quat.left_matrix(spin_matrix_blocks(source, rho, rho_on))
+              - gamma * eig_mass[i][:, None, None] * diagonal)
+    eigen = (scales[1] * inv_root[i])[:, None, None] * blocks
+    return shape, eigen, -(scales[1] * eig_mass * inv_root)[:, None] * lam
 
 
 class _SpinEquations:
     """The local spin equations of :func:`_spin_equations` with their sparse Jacobian.
 
-    Prepared once per source and options (colourings, Jacobian structure); ``linearize``
-    returns the rows (V, 7) and their Jacobian in ``(ρ, λ, γ)`` (7V × (n_ρ + 4V + 1)), ρ per
-    vertex or per face, ``m = M_V`` (generalised) or 1 in the eigen rows.
+    Prepared once per source and options (the Jacobian's index layout); ``linearize`` returns
+    the rows (V, 7) and their Jacobian in ``(ρ, λ, γ)`` (7V × (n_ρ + 4V + 1)), ρ per vertex or
+    per face, ``m = M_V`` (generalised) or 1 in the eigen rows. Every block is exact and
+    closed-form (:func:`_local_blocks`; the ρ-columns are ``B = ∂(E(ρ)λ)/∂ρ``,
+    :func:`qsa_jax._eigen_tangent.rho_jacobian`): no coloured JVPs over the whole mesh.
     """
 
     def __init__(self, source: Mesh, rho_on: str, generalized: bool):
@@ -656,18 +676,23 @@ class _SpinEquations:
         self.mass = vertex_areas(source)
         self.eig_mass = self.mass if generalized else jnp.ones_like(self.mass)
         self.root = jnp.sqrt(self.mass)[:, None]
-        adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
-        V = self.V
-        if rho_on == "vertex":
-            rho_structure = adjacency
-        else:  # row i depends on the faces of its 1-ring
-            faces = np.asarray(t.faces)
-            incidence = sp.coo_matrix((np.ones(faces.size), (faces.reshape(-1),
-                                       np.repeat(np.arange(len(faces)), 3))), shape=(V, len(faces)))
-            rho_structure = ((adjacency + sp.eye(V)) @ incidence).tocsr()
-        self.jac_rho = VertexLocalJacobian(_equations_in_rho, rho_structure, 1)
-        self.jac_lam = VertexLocalJacobian(_equations_in_lam, adjacency, 4)
         self.rho_on = rho_on
+        self.n_rho = self.V if rho_on == "vertex" else source.n_faces
+        # row 7i + r (shape r < 3, eigen 3 + r), column n_ρ + 4j + c for λ_j, n_ρ + 4V for γ
+        lam_col = lambda j: self.n_rho + 4 * np.asarray(j)[..., None, None] + np.arange(4)  # noqa: E731
+        a, b = (np.asarray(t.edges[:, k]) for k in (0, 1))
+        rows_of = np.stack([a, a, b, b], 1)[..., None, None]
+        cols_of = np.stack([a, b, a, b], 1)
+        shape_rows = np.broadcast_to(7 * rows_of + np.arange(3)[:, None], (len(a), 4, 3, 4))
+        shape_cols = np.broadcast_to(lam_col(cols_of)[:, :, None, 0, :], (len(a), 4, 3, 4))
+        i, j = np.asarray(t.pattern_rows), np.asarray(t.pattern_cols)
+        eigen_rows = np.broadcast_to(7 * i[:, None, None] + 3 + np.arange(4)[:, None], (len(i), 4, 4))
+        eigen_cols = np.broadcast_to(lam_col(j)[:, 0, :][:, None, :], (len(i), 4, 4))
+        vid = np.arange(self.V)
+        self._rows = np.concatenate([shape_rows.ravel(), eigen_rows.ravel(),
+                                     (7 * vid[:, None] + 3 + np.arange(4)).ravel()])
+        self._cols = np.concatenate([shape_cols.ravel(), eigen_cols.ravel(),
+                                     np.full(4 * self.V, self.n_rho + 4 * self.V)])
 
     def scales(self, rho, lam, rhs):
         """Per-block scales making each block's typical size 1 (shape rows, eigen rows)."""
@@ -678,15 +703,19 @@ class _SpinEquations:
         return (self.source, rhs, self.mass, self.eig_mass, scales)
 
     def value(self, rho, lam, gamma, rhs, scales):
-        return _equations_in_lam(lam, rho, gamma, *self._args(rhs, scales))
+        return _equations(lam, rho, gamma, *self._args(rhs, scales))
 
     def linearize(self, rho, lam, gamma, rhs, scales):
-        args = self._args(rhs, scales)
-        value, j_rho = self.jac_rho(rho[:, None], lam, gamma, *args)
-        _, j_lam = self.jac_lam(lam, rho, gamma, *args)
-        d_gamma = np.zeros((self.V, 7))
-        d_gamma[:, 3:] = -np.asarray(scales[1] * self.eig_mass[:, None] * lam / self.root)
-        J = sp.hstack([j_rho, j_lam, sp.csr_matrix(d_gamma.reshape(-1, 1))]).tocsr()
+        value = self.value(rho, lam, gamma, rhs, scales)
+        shape, eigen, d_gamma = _local_blocks(rho, lam, gamma, self.source, self.mass,
+                                              self.eig_mass, scales, self.rho_on)
+        B = rho_jacobian(self.source, rho, lam, self.rho_on).tocoo()  # rows 4i + r
+        row_scale = np.asarray(scales[1] / self.root[:, 0])[B.row // 4]
+        rows = np.concatenate([self._rows, 7 * (B.row // 4) + 3 + B.row % 4])
+        cols = np.concatenate([self._cols, B.col])
+        vals = np.concatenate([np.asarray(v).ravel() for v in (shape, eigen, d_gamma)]
+                              + [B.data * row_scale])
+        J = sp.csr_matrix((vals, (rows, cols)), shape=(7 * self.V, self.n_rho + 4 * self.V + 1))
         return np.asarray(value).reshape(-1), J
 
 
@@ -720,8 +749,7 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
     equation ``C y = b(λ)`` (Eqs. 4.6–4.8; λ's free scale and rotation absorb the similarity)
     and λ is an eigenvector, ``E(ρ) λ = γ M_V λ`` (Eq. 4.4, generalised form) or
     ``E(ρ) λ = γ λ`` (``generalized=False``). ρ lives on vertices or faces (``rho_on``). Its
-    Jacobian is sparse (coloured JVPs, :class:`VertexLocalJacobian`, one block for ρ and one
-    for λ), and damped Gauss–Newton with a sparse Cholesky solve converges quadratically
+    Jacobian is sparse and exact in closed form (:class:`_SpinEquations`), and damped Gauss–Newton with a sparse Cholesky solve converges quadratically
     (:func:`qsa_jax._newton.constrained_gauss_newton`). The normalisation of ρ enters as
     dense rows ``A ρ = 0`` (Woodbury): its mean (``"mean"``), its mean and normal components
     (``"project"``), nothing (``"none"``: ρ is then determined by the shape alone). A target

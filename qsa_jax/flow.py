@@ -446,6 +446,23 @@ class _ShiftPredictor:
         self.lam, self.tau = out.lam, tau
 
 
+def _retry_tau(tau: float, rows: dict, max_residual: float, over: SpinResult | None) -> float:
+    """τ after a rejected step: half of it, but not below the last accepted τ when the rejected
+    one was grown from it. A grown τ rejected for its residual (``over``, the first retry only)
+    is retried where the secant through the last accepted step's residual and this one's
+    reaches 0.9·max_residual, within 10–90 % of the way back: the residual grows faster than
+    linearly in τ on thin parts (the bunny's ears), so growth overshoots, and halving would
+    give up the whole gain."""
+    if not rows["tau"] or tau <= rows["tau"][-1]:
+        return tau / 2
+    last, r0 = rows["tau"][-1], rows["residual"][-1]
+    if over is None:
+        return max(tau / 2, last)
+    r1 = float(over.poisson_residual)
+    t = (0.9 * max_residual - r0) / (r1 - r0) if r1 > r0 else 0.5
+    return last + (tau - last) * float(np.clip(t, 0.1, 0.9))
+
+
 def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, preserve, fixed,
                     min_angle, tau_min, tau_max, growth, max_residual, eigen_tol, progress, backend,
                     what, closing_steps=2, max_area_ratio=1e15, predict_shift=True):
@@ -492,7 +509,7 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
 
     while len(rows["tau"]) < max_steps and not done():
         k = len(rows["tau"]) + 1
-        solver_failures = 0
+        solver_failures, retried = 0, False
         # the periods' Jacobian depends on the mesh only: once per step, not per retry
         constraints = closing_constraints(current, backend=backend) if genus else None
         while True:
@@ -547,7 +564,9 @@ def _curvature_flow(mesh, *, h0, max_steps, tau, adaptive, tol, round_tol, prese
             if progress is not None:
                 progress(Progress("flow", f"rejected (tau={tau:.3g}: {problem})", step=k,
                                   seconds=time.perf_counter() - start))
-            tau /= 2
+            tau = _retry_tau(tau, rows, max_residual, out if problem.startswith("integrability")
+                             and not retried else None)
+            retried = True
         ratio = _area_ratio(new)
         if ratio > max_area_ratio:
             # conformal crowding (measured on wolf0): whole regions shrink by orders of

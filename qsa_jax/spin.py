@@ -204,14 +204,26 @@ def transform_edges(mesh: Mesh, lam: Float[Array, "V 4"]) -> Float[Array, "E 3"]
     the result is purely imaginary and returned as a vector of R³.
     """
     i, j = mesh.topology.edges[:, 0], mesh.topology.edges[:, 1]
-    e = quat.from_vector(mesh.vertices[j] - mesh.vertices[i])
-    li, lj = lam[i], lam[j]
+    return _transformed_edge(quat.from_vector(mesh.vertices[j] - mesh.vertices[i]), lam[i], lam[j])
 
+
+def _transformed_edge(e, li, lj):
+    """ẽ (vector part) of edges ``e`` (quaternions) with end spinors ``li``, ``lj`` (Eq. 4.6)."""
     def sandwich(a, b):
         return quat.multiply(quat.multiply(quat.conjugate(a), e), b)
 
     t = (sandwich(li, li) + sandwich(lj, lj)) / 3.0 + (sandwich(li, lj) + sandwich(lj, li)) / 6.0
     return quat.vector_part(t)
+
+
+def transformed_edge_jacobian(mesh: Mesh, lam: Float[Array, "V 4"]) -> Float[Array, "E 2 3 4"]:
+    """``∂ẽ_ij/∂λ_i`` and ``∂ẽ_ij/∂λ_j`` of :func:`transform_edges` per edge (exact: ẽ is
+    quadratic in the pair, Eq. 4.6), the local blocks of ``∂b/∂λ`` (:func:`poisson_rhs` is
+    linear in ẽ)."""
+    i, j = mesh.topology.edges[:, 0], mesh.topology.edges[:, 1]
+    e = quat.from_vector(mesh.vertices[j] - mesh.vertices[i])
+    d = jax.vmap(jax.jacfwd(_transformed_edge, argnums=(1, 2)))(e, lam[i], lam[j])
+    return jnp.stack(d, axis=1)
 
 
 def poisson_rhs(mesh: Mesh, new_edges: Float[Array, "E 3"]) -> Float[Array, "V 3"]:

@@ -728,6 +728,28 @@ def test_newton_cg_continues_from_a_result(small):
         aiap_spin_transform(other, np.zeros(other.n_vertices), init=first)
 
 
+def test_newton_cg_at_another_weight_continues_with_the_end_system(small):
+    """A solve continued from a result at another weight starts from the state and the
+    Gauss–Newton system the first solve ended with (the same ρ′: the same eigenpair, J and K):
+    it reaches the step count, ρ′ and objective of the same continuation built anew, with at
+    least the start's eigensolve, gradient and constant curvature (3 solves) fewer."""
+    mesh, rho = small
+    first = aiap_spin_transform(mesh, rho, weight=10.0)
+    assert aiap._end_key(mesh, first.rho, True) in aiap._LAST_END
+    counts = []
+    for rebuild in (False, True):
+        if rebuild:
+            aiap._LAST_END.clear()
+        linalg.reset_counters()
+        counts.append((aiap_spin_transform(mesh, rho, weight=3.0, init=first),
+                       linalg.counters()["solve_columns"]))
+    (carried, n_carried), (fresh, n_fresh) = counts
+    assert carried.steps == fresh.steps and carried.reason == fresh.reason
+    assert carried.objective == pytest.approx(fresh.objective, rel=1e-8)
+    np.testing.assert_allclose(carried.rho, fresh.rho, atol=1e-6 * np.abs(fresh.rho).max())
+    assert n_carried <= n_fresh - 3
+
+
 def test_newton_cg_reuses_the_trial_factor(reduced):
     """The trial eigensolve's factor of E − σM_V (σ below γ by 10⁻³γ) serves the Jacobian: the
     same factor object (no new factorisation), and J v within the documented relative error

@@ -363,29 +363,31 @@ def test_crane_convention_target_on_spot_is_reached_by_newton():
     assert err <= 1e-8
 
 
-def test_face_rho_jacobian_matches_dense_autodiff(bumpy):
-    """The coloured Jacobian in ρ per face (rectangular structure) against dense jax.jacfwd."""
+@pytest.mark.parametrize("rho_on, generalized", [("vertex", True), ("face", True),
+                                                  ("vertex", False)])
+def test_joint_newton_jacobian_matches_dense_autodiff(bumpy, rho_on, generalized):
+    """The joint Newton's closed-form sparse Jacobian in (ρ, λ, γ), ρ per vertex or per face,
+    both eigenproblems, against dense jax.jacfwd of the same equations at a random point."""
     import jax
     import jax.numpy as jnp
-    import scipy.sparse as sp
 
-    from qsa_jax._sparse_jacobian import VertexLocalJacobian
-    from qsa_jax.fit import _equations_in_rho
+    from qsa_jax.fit import _SpinEquations, _equations
 
-    t, V, F = bumpy.topology, bumpy.n_vertices, bumpy.n_faces
-    mass = geometry.vertex_areas(bumpy)
+    V = bumpy.n_vertices
+    eqs = _SpinEquations(bumpy, rho_on, generalized)
+    n_rho = V if rho_on == "vertex" else bumpy.n_faces
     rng = np.random.default_rng(6)
-    args = (bumpy, jnp.asarray(rng.standard_normal((V, 3))), mass, jnp.ones(V),
-            jnp.array([0.7, 1.3]))
+    rhs, scales = jnp.asarray(rng.standard_normal((V, 3))), jnp.array([0.7, 1.3])
     lam = jnp.asarray(rng.standard_normal((V, 4)))
-    rho = jnp.asarray(rng.standard_normal((F, 1)))
-    incidence = sp.coo_matrix((np.ones(3 * F), (bumpy.faces.reshape(-1), np.repeat(np.arange(F), 3))),
-                              shape=(V, F))
-    adjacency = sp.coo_matrix((np.ones(len(t.pattern_rows)), (t.pattern_rows, t.pattern_cols)))
-    structure = (adjacency @ incidence).tocsr()
-    _, J = VertexLocalJacobian(_equations_in_rho, structure, 1)(rho, lam, 0.3, *args)
-    dense = np.asarray(jax.jacfwd(lambda r: _equations_in_rho(r, lam, 0.3, *args))(rho))
-    dense = dense.reshape(V * 7, F)
+    rho = jnp.asarray(rng.standard_normal(n_rho))
+    value, J = eqs.linearize(rho, lam, 0.3, rhs, scales)
+    args = eqs._args(rhs, scales)
+
+    def rows(x):
+        return _equations(x[n_rho:-1].reshape(V, 4), x[:n_rho], x[-1], *args).reshape(-1)
+    x = jnp.concatenate([rho, lam.reshape(-1), jnp.array([0.3])])
+    dense = np.asarray(jax.jacfwd(rows)(x))
+    np.testing.assert_allclose(value, np.asarray(rows(x)), rtol=1e-14, atol=1e-14)
     assert J.shape == dense.shape
     np.testing.assert_allclose(J.toarray(), dense, rtol=1e-12, atol=1e-12 * np.abs(dense).max())
 

@@ -322,6 +322,24 @@ def test_spot_round_to_1e4_in_10_steps():
 
 
 @pytest.mark.slow
+def test_bunny_round_to_1e4_in_10_steps():
+    """The ears' residual grows faster than linearly in τ, so doubling τ is rejected there; the
+    retry lands between the last accepted τ and the rejected one instead of back at the last
+    (measured: 9 flow steps + the projection, 3 rejections; halving took 10 + 1, 7)."""
+    from conftest import load_shared
+
+    bunny = load_shared("stanford_bunny_closed.off")
+    s = to_sphere(bunny, max_steps=10)
+    assert s.converged and s.steps <= 10
+    assert _sphere_fit(np.asarray(s.vertices)) <= 1e-4
+    assert np.all(np.diff(np.asarray(s.path.willmore)) < 0)
+    tau = np.asarray(s.path.tau)
+    # a retried τ: neither the start 0.25 nor a power-of-two multiple of it
+    assert np.any(np.abs(np.log2(tau / tau[0]) - np.round(np.log2(tau / tau[0]))) > 0.05)
+    assert s.path.rejected < 7
+
+
+@pytest.mark.slow
 def test_spot_rounder_in_10_steps_than_cmcf_in_40():
     from conftest import load_shared
 
