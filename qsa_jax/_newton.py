@@ -4,8 +4,9 @@ Both second-order solvers of the library pose their problem "all at once" in the
 potential ρ *and* the spinor λ, where every equation is local (row i sees the 1-ring of
 vertex i): the fit (:func:`qsa_jax.fit._joint_newton`, Poisson + eigen equations) and the
 as-isometric-as-possible solver (:func:`qsa_jax.aiap.aiap_spin_transform`, conformal spread +
-ρ-misfit + eigen equations). Their Jacobians come from coloured JVPs
-(:mod:`qsa_jax._sparse_jacobian`), and a step is one sparse Cholesky solve of the
+ρ-misfit + eigen equations). Their Jacobians are closed-form where the equations are linear
+or bilinear in the unknowns, and coloured JVPs (:mod:`qsa_jax._sparse_jacobian`) elsewhere;
+a step is one sparse Cholesky solve of the
 Marquardt-damped normal equations (:func:`qsa_jax.linalg.solve`, CHOLMOD when available), with
 a few dense rows (a normalisation of ρ, say) added by the Woodbury identity so that they never
 fill the factor (:class:`DampedNormalEquations`). :func:`constrained_gauss_newton` is the

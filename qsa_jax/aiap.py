@@ -762,8 +762,8 @@ _LAST_END: dict = {}
 
 
 def _end_key(mesh: Mesh, rho, mean_free: bool) -> str:
-    return value_digest(np.asarray(mesh.vertices), np.asarray(mesh.faces),
-                               np.asarray(rho), np.asarray(mean_free))
+    return value_digest(np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(rho),
+                        np.asarray(mean_free))
 
 
 @jax.jit

@@ -749,7 +749,8 @@ def _joint_newton(source: Mesh, target_vertices, rho, *, tol: float = 1e-12,
     equation ``C y = b(λ)`` (Eqs. 4.6–4.8; λ's free scale and rotation absorb the similarity)
     and λ is an eigenvector, ``E(ρ) λ = γ M_V λ`` (Eq. 4.4, generalised form) or
     ``E(ρ) λ = γ λ`` (``generalized=False``). ρ lives on vertices or faces (``rho_on``). Its
-    Jacobian is sparse and exact in closed form (:class:`_SpinEquations`), and damped Gauss–Newton with a sparse Cholesky solve converges quadratically
+    Jacobian is sparse and exact in closed form (:class:`_SpinEquations`), and damped
+    Gauss–Newton with a sparse Cholesky solve converges quadratically
     (:func:`qsa_jax._newton.constrained_gauss_newton`). The normalisation of ρ enters as
     dense rows ``A ρ = 0`` (Woodbury): its mean (``"mean"``), its mean and normal components
     (``"project"``), nothing (``"none"``: ρ is then determined by the shape alone). A target
