@@ -36,7 +36,7 @@ of step 4 (:func:`aiap_tradeoff`). Three solvers (``solver=``):
   squares of *local* residuals once its two means are unknowns — ``Var(u) = min_c Σ m (u − c)²``
   with ``c`` absorbed by λ's free scale (the eigen equation is homogeneous), and
   ``‖Π z‖² = min_k Σ m (z − k)²`` — and the eigen equation ``E(ρ′)λ = γ M_V λ`` (Eq. 4.4) is
-  local too. Each step linearises all of them (coloured JVPs, :mod:`qsa_jax._sparse_jacobian`)
+  local too. Each step linearises all of them (closed-form sparse blocks, ``_joint_jacobian``)
   and solves the Marquardt-damped normal equations by one sparse Cholesky factorisation
   (:mod:`qsa_jax._newton`), with the eigen equations weighted ``s ≫ 1``: as ``s → ∞`` the
   step is the Gauss–Newton step of the reduced problem (P), without ever forming the dense
@@ -104,7 +104,6 @@ from ._eigen_tangent import (
     trial_shift,
     truncated_cg,
 )
-from ._sparse_jacobian import VertexLocalJacobian
 from .linalg._blas import limited
 from .linalg._cache import value_digest
 from ._options import Progress, progress_callback, renamed
@@ -892,29 +891,22 @@ def _analytic_blocks(rho, lam, gamma, mesh: Mesh, mass, scales):
     return conformal, eigen, -(s * root)[:, None] * lam  # the last: eigen rows in γ
 
 
-@functools.lru_cache(maxsize=8)
-def _rho_jacobian(topology) -> VertexLocalJacobian:
-    adjacency = sp.coo_matrix((np.ones(len(topology.pattern_rows)),
-                               (topology.pattern_rows, topology.pattern_cols)))
-    return VertexLocalJacobian(_eigen_rows, adjacency, 1)
-
-
 def _joint_jacobian(state, mesh: Mesh, rho_t, mass, scales, mean_free):
     """Residual (6V,) and sparse Jacobian in ``(ρ′_i, λ_i)`` vertex-major, then γ, k.
 
-    The λ- and γ-columns are exact closed forms (``E`` is linear in λ: its blocks' real
-    form ``L(E_ij)``, Eq. 4.1); only the ρ′-columns of the eigen rows (``E`` is quadratic in
-    ρ′) come from coloured JVPs (:class:`VertexLocalJacobian`, one probe per colour).
+    Every block is closed-form: the λ- and γ-columns (``E`` is linear in λ: its blocks' real
+    form ``L(E_ij)``, Eq. 4.1) and the ρ′-columns of the eigen rows, ``B = ∂(E(ρ′)λ)/∂ρ′``
+    (:func:`qsa_jax._eigen_tangent.rho_jacobian`) scaled as the rows.
     """
     V = mesh.n_vertices
     t = mesh.topology
     rho = state["rho"][:, None]
     lam, gamma = state["lam"], state["gamma"]
     value = _joint_residual(rho, lam, gamma, state["k"], mesh, rho_t, mass, scales)
-    _, d_rho = _rho_jacobian(t)(rho, lam, gamma, mesh, mass, scales[2])
+    d_rho = rho_jacobian(mesh, state["rho"], lam).tocoo()  # rows i*4 + c, cols j
+    d_rho.data = d_rho.data * np.asarray(scales[2] / jnp.sqrt(mass))[d_rho.row // 4]  # _eigen_rows
     conformal, eigen, d_gamma = (np.asarray(v) for v in _analytic_blocks(
         rho, lam, gamma, mesh, mass, scales))
-    d_rho = d_rho.tocoo()  # rows i*4 + c (eigen component), cols j
     b_root = np.asarray(scales[1] * jnp.sqrt(mass))
     vid = np.arange(V)
     rr, cc = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")

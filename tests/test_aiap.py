@@ -378,7 +378,7 @@ def test_normal_equations_keep_their_analysis_when_entries_cancel():
     assert a is not b and a.structure(True) is b.structure(True)
 
 def test_joint_jacobian_matches_dense_autodiff(small):
-    """The closed-form λ/γ columns and the coloured ρ′ columns against jax.jacfwd."""
+    """The closed-form λ, γ and ρ′ columns against jax.jacfwd."""
     mesh, rho = small
     V = mesh.n_vertices
     mass = geometry.vertex_areas(mesh)
