@@ -614,7 +614,8 @@ def aiap_spin_transform(
     init : "sphere": "naive" (the plain spin transformation's λ normalised vertex-wise,
         Sec. 7.1), "ones" (λ ≡ 1) or a (V, 4) array of λ. "potential": a (V,) starting ρ′
         (any string: start from ρ′ = ρ). Either: an :class:`AIAPResult` of this mesh, to
-        continue from its λ or ρ′ (``"newton_cg"`` then reuses its last factorisation, as
+        continue from its λ or ρ′ (``"newton_cg"`` then reuses its last factorisation and, for
+        the result of the last solve, its end state and Gauss–Newton system, as
         :func:`aiap_tradeoff` does between weights).
     tol : stop when the relative decrease of the objective falls below tol ("newton_cg" also
         when the model's predicted decrease does, or a Gauss–Radau bound on what it can still
