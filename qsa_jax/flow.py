@@ -686,7 +686,9 @@ def willmore_flow(
         non-finite step raises.
     max_residual : float
         Adaptive only: a step whose integrability (Poisson) residual exceeds this is retried with
-        ``τ/2``. The residual measures how far the requested curvature change is from a
+        ``τ/2``, or, where τ had just grown, between the last accepted τ and this one, on the
+        secant of the two residuals (then halving, not below the last accepted τ). The residual
+        measures how far the requested curvature change is from a
         spin transformation; above ~5% the least-squares integration distorts angles (on spot,
         τ = 1 from the input: residual 0.095 and 57° max angle change; τ = 0.5: 0.023, 20°).
     tol : float or None
