@@ -19,7 +19,7 @@ time unit measured in the same run (the machine is shared: ratios, not seconds, 
    ``LA×``: its factorisations and solves priced by a factorisation and a back-substitution
    of the same mesh's E timed in the same run (medians of 7), over the plain spin's.
 2. The trade-off over 5 weights, warm-started along w (aiap_tradeoff, default solver),
-   against cold solves at each of its weights, 3 times (pairs: sweep, then the cold solves,
+   against cold solves at each of its weights, 5 times (pairs: sweep, then the cold solves,
    each pair with its own ρ perturbation): wall and linear-algebra ratios to the cold solve at
    w = 10 and to the mean cold solve, and each weight's objective over its cold solve's.
 3. Pose paths ρ(t) = tρ (aiap_path, 4 frames) on the chain wolf0 → wolf1 → wolf2, and
@@ -262,7 +262,7 @@ def solver_section(report, wolf, rho, plain, t_plain):
     save(report)
 
 
-def tradeoff_section(report, wolf, rho, t_plain, pairs=3):
+def tradeoff_section(report, wolf, rho, t_plain, pairs=5):
     """The sweep over 5 weights against cold solves in the same run: ``pairs`` times, with ρ
     perturbed by 1e-9·k (no cached eigensolve), the sweep and then a cold solve at each of its
     weights. Ratios per pair (one machine speed each), and their medians: against the cold
