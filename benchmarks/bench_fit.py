@@ -73,8 +73,9 @@ def problem(name):
     return source, qsa.spin_transform(source, rho_true).mesh
 
 
-def adam(source, target, tol, budget_s, lr):
-    """optax Adam on the same similarity-invariant loss, from the same initial guess."""
+def adam(source, target, tol, budget_s, lr, marks=None):
+    """optax Adam on the same similarity-invariant loss, from the same initial guess; the
+    times to ``marks`` (default :data:`MILESTONES`)."""
     w = qsa.geometry.vertex_areas(target)
     y = target.vertices
 
@@ -103,7 +104,7 @@ def adam(source, target, tol, budget_s, lr):
         rho = optax.apply_updates(rho, updates)
     return dict(solver="adam (baseline)", steps=steps, evaluations=steps,
                 seconds=time.perf_counter() - start, distance=best, reached=best <= tol,
-                milestones=milestones(history), history=history)
+                milestones=milestones(history, marks or MILESTONES))
 
 
 OTHER_FACES = ("spot_remesh", "spot_cloud", "ico_blub")
@@ -165,9 +166,8 @@ def large_round_trip(adam_lr=0.05, lm_steps=2):
         seconds = time.perf_counter() - start
         rows.append(dict(solver=label, steps=fit.steps, seconds=seconds, distance=fit.distance,
                          fit_solver=fit.solver, milestones=milestones(fit.history, LARGE_MARKS)))
-    rows.append(adam(source, targets[0], 1e-10, rows[0]["seconds"], lr=adam_lr))
-    rows[-1]["milestones"] = milestones([(0, s, loss) for _, s, loss in rows[-1].pop("history")],
-                                        LARGE_MARKS)
+    rows.append(adam(source, targets[0], 1e-10, rows[0]["seconds"], lr=adam_lr,
+                     marks=LARGE_MARKS))
     start = time.perf_counter()
     fit = qsa.fit_curvature_potential(source, targets[0], newton=False, max_steps=lm_steps,
                                       solver="levenberg_marquardt")
@@ -490,7 +490,6 @@ def main():
         qsa.spin_transform(source, np.zeros(source.n_vertices)).vertices.block_until_ready()
         _joint_newton(source, target.vertices, np.zeros(source.n_vertices), max_steps=1)
         rows = [adam(source, target, args.tol, args.adam_budget * scale, lr=0.05)]
-        rows[0].pop("history")
         for solver, steps in STEPS.items():
             rows.append(run_solver(source, target, solver, args.tol, max(2, int(steps * scale))))
         base = rows[0]["milestones"]

@@ -1040,7 +1040,7 @@ class _GaussNewtonSystem:
                                     shift=shift)
         self._lam_c_conj = self.tangent.lam_c.conj()
         self.mesh, self.rho = mesh, jnp.asarray(rho)
-        self._constant = self._misfit_free = None
+        self._constant = self._energy_gradient = None
 
     def at_weight(self, c: float) -> "_GaussNewtonSystem":
         """This point's system for another misfit weight c: J, K and the constant's
@@ -1174,9 +1174,9 @@ class _GaussNewtonSystem:
         """Half the gradient of (P): ``Jᵀ M P u / Σm + c M Π z``, ``z = ρ′ − ρ``."""
         m = self.mass
         z = self._centre(z) if self.mean_free else z
-        if self._misfit_free is None:  # the weight-free part, shared by at_weight's copies
-            self._misfit_free = self.jtv(m * self._centre(np.asarray(u))) / m.sum()
-        return self._misfit_free + self.c * m * z
+        if self._energy_gradient is None:  # weight-free: shared by at_weight's copies
+            self._energy_gradient = self.jtv(m * self._centre(np.asarray(u))) / m.sum()
+        return self._energy_gradient + self.c * m * z
 
     def hessian(self, v, mu: float = 0.0):
         """``(JᵀMPJ/Σm + c ΠᵀM_VΠ + μ c M_V) v``."""

@@ -616,6 +616,7 @@ def _newton_applies(newton, smoothness, size) -> bool:
 
 
 # -- joint Newton polish -----------------------------------------------------------------------
+@jax.jit
 def _spin_equations(rho, lam, gamma, source: Mesh, rhs_target, mass, eig_mass, scales):
     """Residuals of the spin transformation as equations in ρ (V or F), λ (V, 4) and γ.
 
@@ -632,14 +633,11 @@ def _spin_equations(rho, lam, gamma, source: Mesh, rhs_target, mass, eig_mass, s
     return jnp.concatenate([scales[0] * shape, scales[1] * eigen], axis=1)
 
 
-@jax.jit
-def _equations(lam, rho, gamma, *args):
-    return _spin_equations(rho, lam, gamma, *args)
-
-
 @functools.partial(jax.jit, static_argnames="rho_on")
-def _local_blocks(rho, lam, gamma, source: Mesh, mass, eig_mass, scales, rho_on: str):
-    """The λ- and γ-columns of :func:`_spin_equations`' Jacobian, exact and local: the shape
+def _local_blocks(rho, lam, gamma, source: Mesh, rhs_target, mass, eig_mass, scales,
+                  rho_on: str):
+    """:func:`_spin_equations` and the λ- and γ-columns of its Jacobian (one dispatch: E's blocks
+    serve both), exact and local: the shape
     rows' ``∂b_a/∂λ`` per edge ``a → b`` (±w ∂ẽ/∂λ, Eqs. 4.6–4.7; (E, 4, 3, 4) for the row/column
     pairs (a, a), (a, b), (b, a), (b, b)), the eigen rows' ``L(E_ij) − γ m_i δ_ij`` per pattern
     entry (E is linear in λ: its blocks' real form, Eq. 4.1) and their γ-column ``−m λ``, each
@@ -657,7 +655,8 @@ def _local_blocks(rho, lam, gamma, source: Mesh, mass, eig_mass, scales, rho_on:
     blocks = (quat.left_matrix(spin_matrix_blocks(source, rho, rho_on))
               - gamma * eig_mass[i][:, None, None] * diagonal)
     eigen = (scales[1] * inv_root[i])[:, None, None] * blocks
-    return shape, eigen, -(scales[1] * eig_mass * inv_root)[:, None] * lam
+    value = _spin_equations(rho, lam, gamma, source, rhs_target, mass, eig_mass, scales)
+    return value, shape, eigen, -(scales[1] * eig_mass * inv_root)[:, None] * lam
 
 
 class _SpinEquations:
@@ -703,12 +702,11 @@ class _SpinEquations:
         return (self.source, rhs, self.mass, self.eig_mass, scales)
 
     def value(self, rho, lam, gamma, rhs, scales):
-        return _equations(lam, rho, gamma, *self._args(rhs, scales))
+        return _spin_equations(rho, lam, gamma, *self._args(rhs, scales))
 
     def linearize(self, rho, lam, gamma, rhs, scales):
-        value = self.value(rho, lam, gamma, rhs, scales)
-        shape, eigen, d_gamma = _local_blocks(rho, lam, gamma, self.source, self.mass,
-                                              self.eig_mass, scales, self.rho_on)
+        value, shape, eigen, d_gamma = _local_blocks(
+            rho, lam, gamma, *self._args(rhs, scales), rho_on=self.rho_on)
         B = rho_jacobian(self.source, rho, lam, self.rho_on).tocoo()  # rows 4i + r
         row_scale = np.asarray(scales[1] / self.root[:, 0])[B.row // 4]
         rows = np.concatenate([self._rows, 7 * (B.row // 4) + 3 + B.row % 4])

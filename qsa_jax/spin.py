@@ -203,8 +203,13 @@ def transform_edges(mesh: Mesh, lam: Float[Array, "V 4"]) -> Float[Array, "E 3"]
     ``ẽ = ⅓ λ̄_i e λ_i + ⅙ λ̄_i e λ_j + ⅙ λ̄_j e λ_i + ⅓ λ̄_j e λ_j`` with ``e = f_j − f_i``;
     the result is purely imaginary and returned as a vector of R³.
     """
+    return _transformed_edge(*_edge_ends(mesh, lam))
+
+
+def _edge_ends(mesh: Mesh, lam):
+    """Per edge ``(i, j)``: its vector ``f_j − f_i`` as a quaternion, ``λ_i`` and ``λ_j``."""
     i, j = mesh.topology.edges[:, 0], mesh.topology.edges[:, 1]
-    return _transformed_edge(quat.from_vector(mesh.vertices[j] - mesh.vertices[i]), lam[i], lam[j])
+    return quat.from_vector(mesh.vertices[j] - mesh.vertices[i]), lam[i], lam[j]
 
 
 def _transformed_edge(e, li, lj):
@@ -220,9 +225,7 @@ def transformed_edge_jacobian(mesh: Mesh, lam: Float[Array, "V 4"]) -> Float[Arr
     """``∂ẽ_ij/∂λ_i`` and ``∂ẽ_ij/∂λ_j`` of :func:`transform_edges` per edge (exact: ẽ is
     quadratic in the pair, Eq. 4.6), the local blocks of ``∂b/∂λ`` (:func:`poisson_rhs` is
     linear in ẽ)."""
-    i, j = mesh.topology.edges[:, 0], mesh.topology.edges[:, 1]
-    e = quat.from_vector(mesh.vertices[j] - mesh.vertices[i])
-    d = jax.vmap(jax.jacfwd(_transformed_edge, argnums=(1, 2)))(e, lam[i], lam[j])
+    d = jax.vmap(jax.jacfwd(_transformed_edge, argnums=(1, 2)))(*_edge_ends(mesh, lam))
     return jnp.stack(d, axis=1)
 
 

@@ -371,7 +371,7 @@ def test_joint_newton_jacobian_matches_dense_autodiff(bumpy, rho_on, generalized
     import jax
     import jax.numpy as jnp
 
-    from qsa_jax.fit import _SpinEquations, _equations
+    from qsa_jax.fit import _SpinEquations, _spin_equations
 
     V = bumpy.n_vertices
     eqs = _SpinEquations(bumpy, rho_on, generalized)
@@ -384,7 +384,7 @@ def test_joint_newton_jacobian_matches_dense_autodiff(bumpy, rho_on, generalized
     args = eqs._args(rhs, scales)
 
     def rows(x):
-        return _equations(x[n_rho:-1].reshape(V, 4), x[:n_rho], x[-1], *args).reshape(-1)
+        return _spin_equations(x[:n_rho], x[n_rho:-1].reshape(V, 4), x[-1], *args).reshape(-1)
     x = jnp.concatenate([rho, lam.reshape(-1), jnp.array([0.3])])
     dense = np.asarray(jax.jacfwd(rows)(x))
     np.testing.assert_allclose(value, np.asarray(rows(x)), rtol=1e-14, atol=1e-14)
