@@ -144,6 +144,9 @@ def large_round_trip(adam_lr=0.05, lm_steps=2):
     ``lm_steps`` steps, and one plain spin transformation as the unit."""
     import trimesh
 
+    if not (DATA / "stanford_bunny_closed.off").exists():
+        print(f"skipped: {DATA / 'stanford_bunny_closed.off'} does not exist")
+        return 0
     bunny = qsa.load_mesh(DATA / "stanford_bunny_closed.off")
     v, f = trimesh.remesh.subdivide_loop(np.asarray(bunny.vertices), np.asarray(bunny.faces),
                                          iterations=1)
