@@ -18,7 +18,8 @@ with the default options), spot + Gaussian noise (1e-3 and 1e-2 of the radius), 
 shared pieces on that mesh: the library's default path (joint Newton, then the reduced
 Gauss–Newton ``newton_cg``), ``newton_cg`` without Newton, the all-at-once sparse Gauss–Newton
 after Newton, Levenberg–Marquardt after Newton (``--solvers`` picks rows) and optax Adam with a
-time budget, all from the same start, in the same run; distance, gradient ratio (``‖∇_ρ f‖``
+time budget, all from the same start (the library's ``init="auto"``: of Eq. 3.6, smoothed or
+not, and ρ = 0 the one of least loss), in the same run; distance, gradient ratio (``‖∇_ρ f‖``
 end / start), stationarity (ratio ≤ 1e-4), steps, seconds and their ratio to the first row,
 factorisations and solves (linalg counters). ``--compare-shift`` follows each ``newton_cg`` row
 with the same fit without its shifted trial eigensolves (``shifted_trials=False``).
@@ -237,14 +238,16 @@ def adam_loop(value_and_grad, rho, budget_s, lr):
 
 def adam_stationary(source, target, budget_s, lr=0.02):
     """optax Adam on the fit's objective with a time budget; gradient ratio by the library's."""
-    from qsa_jax.fit import _Pairs, _TrueObjective
+    from qsa_jax.fit import _best_start, _Pairs, _start_candidates, _TrueObjective
 
     w = qsa.geometry.vertex_areas(source.with_vertices(target))
     y = jnp.asarray(target)
     pairs = _Pairs(jnp.arange(source.n_vertices), y, w / jnp.sum(w),
                    qsa.geometry.rms_radius(y, w))
     objective = _TrueObjective(source, pairs, None, {})
-    rho = half_density_potential(source, source.with_vertices(target))
+    # the library's default start (init="auto"): the candidate of least loss
+    _, rho = _best_start(_start_candidates(source, source.with_vertices(target)),
+                         lambda r: float(objective.value_and_gradient(r)[0]))
     best, g0, steps, start = adam_loop(objective.value_and_gradient, rho, budget_s, lr)
     return dict(solver="adam (baseline)", steps=steps, seconds=time.perf_counter() - start,
                 distance=float(np.sqrt(2 * best[0])), gradient_ratio=best[2] / g0,
@@ -307,12 +310,13 @@ def run_unreachable(cases, budget, max_steps, solvers, compare_shift=False,
             counts = qsa.linalg.counters()
             rows.append(dict(solver=label, steps=fit.steps, seconds=time.perf_counter() - start,
                              distance=fit.distance, gradient_ratio=fit.gradient_ratio,
-                             stationary=fit.stationary, load=os.getloadavg()[0],
+                             stationary=fit.stationary, start=fit.start,
+                             load=os.getloadavg()[0],
                              factorizations=counts["factorizations"], solves=counts["solves"],
                              shift_fallbacks=counts["shift_fallbacks"]))
             print(f"  {label}: {rows[-1]['seconds']:.1f} s, {counts['factorizations']} "
                   f"factorisations, {counts['solves']} solves, {counts['shift_fallbacks']} "
-                  f"shift fallbacks (load {rows[-1]['load']:.1f})", flush=True)
+                  f"shift fallbacks, start {fit.start} (load {rows[-1]['load']:.1f})", flush=True)
         if budget > 0:
             rows.append(adam_stationary(source, target, budget))
         load = os.getloadavg()[0]

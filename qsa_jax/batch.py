@@ -584,7 +584,8 @@ def _job_fit(task, o):
                                   smoothness=o["smoothness"])
     return ({"rho": np.asarray(fit.rho), "vertices": np.asarray(fit.vertices)},
             {"V": source.n_vertices, "loss": float(fit.loss), "distance": float(fit.distance),
-             "steps": int(fit.steps), "converged": bool(fit.converged), "solver": fit.solver},
+             "steps": int(fit.steps), "converged": bool(fit.converged), "solver": fit.solver,
+             "start": fit.start},
             source.with_vertices(fit.vertices))
 
 

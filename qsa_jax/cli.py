@@ -331,7 +331,7 @@ def cmd_fit(args):
     print(f"{fit.solver}: {fit.steps} steps, {'converged' if fit.converged else 'NOT converged'}; "
           f"loss {fit.loss:.3e}; distance to target {fit.distance:.3e} (relative to radius); "
           f"gradient ratio {fit.gradient_ratio:.1e} "
-          f"({'stationary' if fit.stationary else 'NOT stationary'}) → {out}")
+          f"({'stationary' if fit.stationary else 'NOT stationary'}); start {fit.start} → {out}")
     fitted = source.with_vertices(fit.vertices)
     if out_mesh:
         _save_mesh(out_mesh, fitted)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 
 import equinox as eqx
 import jax
@@ -64,6 +65,7 @@ from .geometry import (
 from ._newton import (DampedNormalEquations, backtrack, constrained_gauss_newton,
                       eigen_row_norm, spin_eigen_defect)
 from ._eigen_tangent import rho_jacobian
+from ._patterns import diagonal_entries, scalar_pattern
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
 from .spin import (CONVENTIONS, poisson_rhs, scale_to_poisson_target, spin_transform,
                    transform_edges, transformed_edge_jacobian)
@@ -72,6 +74,7 @@ __all__ = [
     "FitResult",
     "fit_curvature_potential",
     "half_density_potential",
+    "smoothed_potential",
 ]
 
 _SOLVERS = ("newton_cg", "sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton")
@@ -99,6 +102,8 @@ class FitResult(eqx.Module):
         value at the initial ρ, through ``spin_transform``'s autodiff.
     stationary : ``gradient_ratio ≤ 1e-4`` (:data:`STATIONARY_RATIO`): the fit ended at a
         stationary point of the loss (a local minimum, as every step decreased it).
+    start : the initial ρ taken (``init``): ``"half_density"``, ``"half_density smoothed at
+        t = … h̄²"``, ``"zero"`` or ``"init"`` (an array given).
     """
 
     rho: np.ndarray
@@ -112,6 +117,7 @@ class FitResult(eqx.Module):
     newton_residuals: list | None = None
     gradient_ratio: float | None = None
     stationary: bool | None = None
+    start: str | None = None
 
 
 def _jacobian_norm(fn, x, iterations: int = 6) -> float:
@@ -161,6 +167,86 @@ def half_density_potential(source: Mesh, target: Mesh) -> jax.Array:
     """Eq. (3.6): ρ = (H̃|df̃| − H|df|) / |df|, with |df| = √(M_V) per vertex."""
     delta = mean_curvature_half_density(target) - mean_curvature_half_density(source)
     return delta / jnp.sqrt(vertex_areas(source))
+
+
+#: smoothing times of the starts that ``init="auto"`` tries when Eq. (3.6) is noise, in units
+#: of h̄² (h̄ the source's mean edge length)
+START_SMOOTHING = (4.0, 16.0, 64.0, 256.0)
+#: the share of Eq. (3.6)'s norm that one heat step at ``START_SMOOTHING[0]`` must remove for
+#: ``init="auto"`` to probe other starts (0.18–0.38 on smooth spot and blub targets, 0.45–0.92
+#: on wolf's thin limbs, 0.94–0.98 on noisy targets)
+NOISE_SHARE = 0.5
+#: the distance ratio to Eq. (3.6) below which a probe replaces it as the start (noisy spot:
+#: 0.34 and 0.16; smooth targets, whatever their share: ≥ 0.8, docs/numerics.md)
+START_GAIN = 0.5
+
+
+def smoothed_potential(mesh: Mesh, rho, time: float) -> jax.Array:
+    """One implicit heat step ``(M_V + t C)⁻¹ M_V ρ`` of a vertex function (C the cotangent
+    Laplacian, Eq. 4.9): it damps the components of eigenvalue κ of ``M_V⁻¹C`` by 1/(1 + tκ)
+    and keeps the M_V-weighted mean. ``time`` t ≥ 0 is in area units (t = 0: ρ itself).
+
+    Example
+    -------
+    >>> import trimesh
+    >>> s = trimesh.creation.icosphere(3); mesh = Mesh(s.vertices, s.faces)
+    >>> rho = jnp.asarray(s.vertices[:, 2])   # a first spherical harmonic, κ = 2
+    >>> bool(jnp.allclose(smoothed_potential(mesh, rho, 0.5), rho / 2, atol=1e-2))
+    True
+    """
+    rho = jnp.asarray(rho, jnp.float64)
+    if not time > 0:
+        return rho
+    t = mesh.topology
+    mass = vertex_areas(mesh)
+    values = (time * cotan_laplacian_values(mesh)).at[diagonal_entries(t)].add(mass)
+    return linalg.solve(scalar_pattern(t), values, mass * rho)
+
+
+def _start_candidates(source: Mesh, target: Mesh):
+    """``init="auto"``'s starts, ``(name, ρ per vertex)``, Eq. (3.6) first: alone, unless one
+    heat step at ``START_SMOOTHING[0]`` h̄² removes more than :data:`NOISE_SHARE` of its
+    M_V-norm (mean removed), i.e. its energy lies at the mesh's own scale (Eq. 3.6
+    differentiates the target twice, which amplifies noise in it by h̄⁻²). Then also Eq. (3.6)
+    smoothed at each :data:`START_SMOOTHING` time, and ρ = 0, as probes."""
+    edges = np.asarray(source.topology.edges)
+    x = np.asarray(source.vertices)
+    h2 = float(np.mean(np.sum((x[edges[:, 0]] - x[edges[:, 1]]) ** 2, axis=1)))
+    raw = half_density_potential(source, target)
+    first = smoothed_potential(source, raw, START_SMOOTHING[0] * h2)
+    mass = vertex_areas(source)
+    norm = lambda r: jnp.sqrt(mass @ (r - mass @ r / jnp.sum(mass)) ** 2)  # noqa: E731
+    if not float(norm(raw - first)) > NOISE_SHARE * float(norm(raw)):
+        return [("half_density", raw)]
+    return [("half_density", raw)] + [(f"half_density smoothed at t = {c:g} h̄²",
+             first if k == 0 else smoothed_potential(source, raw, c * h2))
+            for k, c in enumerate(START_SMOOTHING)] + [("zero", jnp.zeros(source.n_vertices))]
+
+
+def _best_start(candidates, value):
+    """``(name, ρ)`` of the start: the first candidate, unless another's finite ``value(ρ)``
+    (the distance) is below :data:`START_GAIN` times the first's; then the one of least value. A
+    single candidate is taken as it is. The candidates are probes: one whose spin
+    transformation fails is skipped, and their health warnings are not shown (the fit's own
+    iterates still warn)."""
+    if len(candidates) == 1:
+        return candidates[0]
+    values = []
+    for name, rho in candidates:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", linalg.HealthWarning)
+            try:
+                values.append(float(value(rho)))
+            except (linalg.FactorizationError, linalg.ConvergenceError, linalg.HealthError,
+                    MeshError):
+                values.append(np.nan)
+    values = np.where(np.isfinite(values), values, np.inf)
+    if not np.isfinite(values.min()):
+        raise linalg.HealthError("no start of the fit gives a finite distance (Eq. 3.6, smoothed "
+                                 "or not, and ρ = 0): check the target for NaN and for a mesh "
+                                 "that matches the source vertex by vertex")
+    best = int(np.argmin(values))
+    return candidates[best if values[best] < START_GAIN * values[0] else 0]
 
 
 def _as_target(source: Mesh, target) -> Mesh:
@@ -241,9 +327,16 @@ def fit_curvature_potential(
         the varifold costs O(F_source · F_target) kernel evaluations per evaluation (in
         blocks, so memory stays linear): decimate large targets first. ``newton`` and the
         regularisers apply to ``"vertices"`` only.
-    init : {"half_density", "zero"}, (V,) array or None
-        Start from Eq. (3.6), ρ = (H̃|df̃| − H|df|)/|df| (:func:`half_density_potential`), or 0.
-        None: "half_density" for ``loss="vertices"``, "zero" for the others.
+    init : {"auto", "half_density", "zero"}, (V,) array or None
+        ``"half_density"``: Eq. (3.6), ρ = (H̃|df̃| − H|df|)/|df| (:func:`half_density_potential`);
+        ``"zero"``: ρ = 0. ``"auto"``: Eq. (3.6), unless it is noise: Eq. (3.6) differentiates
+        the target twice, which amplifies noise in it by h̄⁻² (h̄ the source's mean edge
+        length). Where one implicit heat step (:func:`smoothed_potential`, t = 4 h̄²) removes
+        more than half of its norm (:data:`NOISE_SHARE`), Eq. (3.6) smoothed at t = 4, 16, 64
+        and 256 h̄² (:data:`START_SMOOTHING`) and ρ = 0 are probed (six spin transformations),
+        and the one of least loss is the start if its distance is below half of Eq. (3.6)'s
+        (:data:`START_GAIN`). ``FitResult.start`` names the one taken.
+        None: "auto" for ``loss="vertices"``, "zero" for the others.
     solver : {"newton_cg", "sparse_gauss_newton", "levenberg_marquardt", "gauss_newton", "bfgs", "newton"}
         The solver that continues where the joint Newton method stalls (the target is not
         reachable: noise, another model, another pose), or ``"newton"``: Newton alone (its best
@@ -307,7 +400,7 @@ def fit_curvature_potential(
         return _fit_correspondence_free(source, target, loss, "zero" if init is None else init,
                                         solver, tol, atol, max_steps, gradient_tol, progress,
                                         spin_options)
-    init = "half_density" if init is None else init
+    init = "auto" if init is None else init
     if precondition not in ("area", "laplacian", None):
         raise ValueError(f"precondition must be 'area', 'laplacian' or None, not {precondition!r}")
     for name, value in (("smoothness", smoothness), ("size", size)):
@@ -330,16 +423,16 @@ def fit_curvature_potential(
     source = require_sphere(as_mesh(source, "source"), "fitting a curvature potential")
     target = _as_target(source, target)
     if isinstance(init, str):
-        if init == "half_density":
-            rho0 = half_density_potential(source, target)
-            if rho_on == "face":  # the corner mean of Eq. (3.6)'s vertex values
-                rho0 = jnp.mean(rho0[source.faces], axis=1)
-        elif init == "zero":
-            rho0 = jnp.zeros(source.n_vertices if rho_on == "vertex" else source.n_faces)
-        else:
-            raise ValueError(f"init must be 'half_density', 'zero' or an array, not {init!r}")
+        if init not in ("auto", "half_density", "zero"):
+            raise ValueError(f"init must be 'auto', 'half_density', 'zero' or an array, not "
+                             f"{init!r}")
+        candidates = (_start_candidates(source, target) if init == "auto" else
+                      [("half_density", half_density_potential(source, target))]
+                      if init == "half_density" else [("zero", jnp.zeros(source.n_vertices))])
+        if rho_on == "face":  # the corner mean of the vertex values
+            candidates = [(k, jnp.mean(r[source.faces], axis=1)) for k, r in candidates]
     else:
-        rho0 = check_rho(source, init, rho_on)
+        candidates = [("init", check_rho(source, init, rho_on))]
     progress = progress_callback(progress, legacy=lambda e: (e.step, e.seconds, e.value))
 
     weights = vertex_areas(target)
@@ -379,6 +472,8 @@ def fit_curvature_potential(
         jax.debug.callback(record, loss)
         return loss
 
+    # compared by the residual's norm (the distance without regulariser), not its square
+    start, rho0 = _best_start(candidates, lambda rho: float(jnp.linalg.norm(residual(rho, None))))
     mass = vertex_areas(source) if rho_on == "vertex" else face_areas(source)
     pairs = _Pairs(jnp.arange(source.n_vertices), y, w, radius)
     regularizer = _regularizer_rows(source, edge_w, size_w) if (smoothness or size) else None
@@ -394,7 +489,7 @@ def fit_curvature_potential(
         if outcome.converged or solver == "newton":
             return _fit_result(source, outcome.rho, residual, y, weights, steps,
                                outcome.converged, history, "newton", newton_residuals,
-                               spin_options, objective, g0)
+                               spin_options, objective, g0, start)
         name = f"newton+{solver}"
         # the better start: a stalled Newton iterate can be worse than the initial guess
         if float(jnp.sum(residual(jnp.asarray(outcome.rho), None)**2)) < float(
@@ -411,7 +506,7 @@ def fit_curvature_potential(
                   **spin_options)
         return _fit_result(source, out.rho, residual, y, weights, steps + out.steps,
                            out.reason == "stationary", history, name, newton_residuals,
-                           spin_options, objective, g0, gradient=out.gradient)
+                           spin_options, objective, g0, start, gradient=out.gradient)
     if solver == "bfgs":
         sol = optx.minimise(loss_logged, optx.BFGS(rtol=tol, atol=atol), rho0,
                             max_steps=max_steps, throw=False)
@@ -434,7 +529,7 @@ def fit_curvature_potential(
         sol = optx.least_squares(scaled, opt, rho0, max_steps=max_steps, throw=False)
     return _fit_result(source, sol.value, residual, y, weights,
                        steps + int(sol.stats["num_steps"]), sol.result == optx.RESULTS.successful,
-                       history, name, newton_residuals, spin_options, objective, g0)
+                       history, name, newton_residuals, spin_options, objective, g0, start)
 
 
 def _recorder(progress):
@@ -550,7 +645,8 @@ def _fit_correspondence_free(source, target, loss, init, solver, tol, atol, max_
         distance=float(np.sqrt(max(value, 0.0))), steps=int(sol.stats["num_steps"]),
         converged=bool(sol.result == optx.RESULTS.successful), history=history,
         solver=f"bfgs ({loss})", gradient_ratio=g1 / g0 if g0 > 0 else 0.0,
-        stationary=bool((g1 / g0 if g0 > 0 else 0.0) <= STATIONARY_RATIO))
+        stationary=bool((g1 / g0 if g0 > 0 else 0.0) <= STATIONARY_RATIO),
+        start="zero" if isinstance(init, str) else "init")
 
 
 def _fit_chamfer(source, target, init, solver, max_steps, gradient_tol, progress,
@@ -577,7 +673,8 @@ def _fit_chamfer(source, target, init, solver, max_steps, gradient_tol, progress
         distance=float(np.sqrt(2 * max(out["value"], 0.0))), steps=out["outer"] + out["inner"],
         converged=out["reason"] == "stationary", history=history,
         solver=f"icp+{solver} (chamfer)", gradient_ratio=float(out["ratio"]),
-        stationary=bool(out["ratio"] <= gradient_tol))
+        stationary=bool(out["ratio"] <= gradient_tol),
+        start="zero" if isinstance(init, str) else "init")
 
 
 #: Gauss–Newton steps on each fixed Chamfer assignment before re-assigning
@@ -585,7 +682,7 @@ _ICP_INNER_STEPS = 2
 
 
 def _fit_result(source, rho, residual, y, weights, steps, converged, history, solver,
-                newton_residuals, spin_options, objective, g0, gradient=None) -> FitResult:
+                newton_residuals, spin_options, objective, g0, start, gradient=None) -> FitResult:
     final = spin_transform(source, rho, **spin_options)
     gradient = objective.gradient_norm(jnp.asarray(rho)) if gradient is None else gradient
     ratio = gradient / g0 if g0 > 0 else 0.0
@@ -603,6 +700,7 @@ def _fit_result(source, rho, residual, y, weights, steps, converged, history, so
         newton_residuals=newton_residuals,
         gradient_ratio=float(ratio),
         stationary=bool(ratio <= STATIONARY_RATIO),
+        start=start,
     )
 
 

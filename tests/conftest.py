@@ -159,6 +159,18 @@ def sphere_with_rho(level: int, perturb: float, seed: int, amplitude: float, fie
     return mesh, np.asarray(normalize_rho(mesh, amplitude * smooth_field(v, field_seed)))
 
 
+def similarity_residual(x, y, w):
+    """``(s R x + t − y, y − ȳ)`` for the similarity that best maps x onto y with weights w
+    (weighted Umeyama, NumPy; ȳ the weighted centroid)."""
+    w = w / w.sum()
+    mx, my = w @ x, w @ y
+    xc, yc = x - mx, y - my
+    u, s, vt = np.linalg.svd((w[:, None] * yc).T @ xc)
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    scale = np.trace(np.diag(s) @ d) / np.sum(w * np.sum(xc**2, 1))
+    return scale * xc @ (u @ d @ vt).T + my - y, yc
+
+
 def dense(E) -> np.ndarray:
     """A BCOO or SciPy matrix as a dense NumPy array."""
     return np.asarray(E.todense())

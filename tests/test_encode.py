@@ -16,18 +16,12 @@ from qsa_jax import _encode
 from qsa_jax.flow import decode, encode, from_sphere, to_sphere
 from qsa_jax.linalg import ConvergenceError
 
-from conftest import bumpy_mesh, icosphere
+from conftest import bumpy_mesh, icosphere, similarity_residual
 
 
 def _umeyama_error(x, y, w):
     """Max distance / radius of y to the best similarity image of x (weights w), NumPy."""
-    w = w / w.sum()
-    mx, my = w @ x, w @ y
-    xc, yc = x - mx, y - my
-    u, s, vt = np.linalg.svd((w[:, None] * yc).T @ xc)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    scale = np.trace(np.diag(s) @ d) / np.sum(w * np.sum(xc**2, 1))
-    err = np.linalg.norm(scale * xc @ (u @ d @ vt).T + my - y, axis=1)
+    err = np.linalg.norm(similarity_residual(x, y, w)[0], axis=1)
     return err.max() / np.max(np.linalg.norm(y - y.mean(0), axis=1))
 
 

@@ -20,6 +20,7 @@ from qsa_jax.fit import (
 )
 from qsa_jax.geometry import shape_distance
 
+from conftest import similarity_residual
 from test_fit import _fd_gradient_norm, _smooth_rho
 
 
@@ -162,3 +163,107 @@ def test_other_spin_options_and_regulariser_on_an_unreachable_target(ico, crane_
         assert fit.stationary and fit.gradient_ratio <= 1e-4
     losses = [loss for _, _, loss in fit.history]
     assert losses[-1] == min(losses)
+
+
+def _barycentric_areas(x, faces):
+    """Vertex areas, a third of each adjacent face's area (NumPy)."""
+    a = 0.5 * np.linalg.norm(np.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]]), axis=1)
+    return np.bincount(faces.ravel(), np.repeat(a / 3.0, 3), minlength=len(x))
+
+
+def _aligned_rms(x, y, w):
+    """RMS (weights w) of y minus the best similarity image of x, over y's weighted RMS radius:
+    the fit's ``distance``, by weighted Umeyama in NumPy."""
+    err, yc = similarity_residual(x, y, w)
+    return np.sqrt(np.sum(w * np.sum(err**2, 1)) / np.sum(w * np.sum(yc**2, 1)))
+
+
+def test_smoothed_potential_is_one_implicit_heat_step():
+    """``(M + tC)⁻¹ M ρ`` against a dense solve with libigl's cotangent and barycentric mass
+    matrices (C = −igl.cotmatrix), and the damping 1/(1 + 2t) of a first spherical harmonic."""
+    igl = pytest.importorskip("igl")
+    from qsa_jax.fit import smoothed_potential
+
+    s = trimesh.creation.icosphere(3)
+    mesh = Mesh(s.vertices, s.faces)
+    v, f = np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+    C = -igl.cotmatrix(v, f).toarray()
+    M = igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_BARYCENTRIC).toarray()
+    rho = np.random.default_rng(0).standard_normal(len(v))
+    for t in (0.01, 0.3):
+        dense = np.linalg.solve(M + t * C, M @ rho)
+        np.testing.assert_allclose(np.asarray(smoothed_potential(mesh, rho, t)), dense,
+                                   rtol=0, atol=1e-11 * np.abs(dense).max())
+    np.testing.assert_array_equal(np.asarray(smoothed_potential(mesh, rho, 0.0)), rho)
+    z = v[:, 2]  # −Δz = 2z on the unit sphere
+    np.testing.assert_allclose(np.asarray(smoothed_potential(mesh, z, 0.5)), z / 2, atol=1e-2)
+
+
+def _unit_spot():
+    from conftest import load_shared
+
+    spot = load_shared("crane_spot.obj")
+    v = np.asarray(spot.vertices)
+    v = v - v.mean(0)
+    return Mesh(v / np.linalg.norm(v, axis=1).max(), spot.topology)
+
+
+def test_auto_start_keeps_eq_3_6_on_smooth_targets():
+    """Smooth targets keep Eq. (3.6). On an icosphere round trip and spot's Crane-convention
+    target one heat step removes ≈ 20 % of its norm: no probe. On blub's Crane-convention
+    target (thin fins) it removes ≈ 70 %: the probes are made, ρ = 0 has the least distance
+    (every distance recomputed here in NumPy), but not half of Eq. (3.6)'s, and Eq. (3.6) is
+    kept (on the benchmark's blub target it converges in 14 s, ρ = 0 in 50 steps to 1.2e-2)."""
+    from conftest import load_shared
+    from qsa_jax.fit import START_GAIN, _best_start, _start_candidates
+
+    s = trimesh.creation.icosphere(3)
+    blub = load_shared("crane_blub.obj")
+    v = np.asarray(blub.vertices)
+    v = v - v.mean(0)
+    blub = Mesh(v / np.linalg.norm(v, axis=1).max(), blub.topology)
+    crane = dict(generalized=False, normalize="none")
+    for mesh, options, probed in ((Mesh(s.vertices, s.faces), {}, False),
+                                  (_unit_spot(), crane, False), (blub, crane, True)):
+        x, y, z = np.asarray(mesh.vertices).T
+        target = np.asarray(spin_transform(mesh, 2.0 * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z),
+                                           **options).vertices)
+        w = _barycentric_areas(target, np.asarray(mesh.faces))
+        candidates = _start_candidates(mesh, Mesh(target, mesh.topology))
+        distances = {name: _aligned_rms(np.asarray(spin_transform(mesh, rho).vertices), target, w)
+                     for name, rho in candidates}
+        print(distances)
+        assert (len(candidates) > 1) == probed
+        assert _best_start(candidates, lambda rho: _aligned_rms(
+            np.asarray(spin_transform(mesh, rho).vertices), target, w))[0] == "half_density"
+        if probed:
+            least = min(distances, key=distances.get)
+            assert least != "half_density"
+            assert distances[least] >= START_GAIN * distances["half_density"]
+
+
+def test_noisy_spot_auto_start_ends_below_the_clean_distance():
+    """spot (2.9k V) plus noise at 1e-3 of its radius: Eq. (3.6) differentiates the noise twice
+    (its start is 10× ‖ρ‖ off), and the fit from it ends stationary above the clean shape's
+    distance (3.9e-3 against 2.9e-3, docs/numerics.md). The default start is then the probe of
+    least loss (every probe's distance recomputed here in NumPy), a smoothed Eq. (3.6), from
+    which the fit ends stationary below the clean distance, a feasible point."""
+    from qsa_jax.fit import _start_candidates
+
+    source = _unit_spot()
+    faces = np.asarray(source.faces)
+    x, y, z = np.asarray(source.vertices).T
+    clean = np.asarray(spin_transform(source, 2.0 * (np.sin(2 * x) * np.cos(3 * y) + 0.5 * z)).vertices)
+    noisy = clean + 1e-3 * np.random.default_rng(0).standard_normal(clean.shape)
+    w = _barycentric_areas(noisy, faces)
+    clean_distance = _aligned_rms(clean, noisy, w)
+    starts = {name: _aligned_rms(np.asarray(spin_transform(source, rho).vertices), noisy, w)
+              for name, rho in _start_candidates(source, Mesh(noisy, source.topology))}
+    fit = fit_curvature_potential(source, noisy)
+    distance = _aligned_rms(np.asarray(fit.vertices), noisy, w)
+    print(f"starts {starts}; clean {clean_distance:.4e}; fit {fit.solver} from {fit.start}: "
+          f"{distance:.4e}, ratio {fit.gradient_ratio:.1e}, {fit.steps} steps")
+    assert fit.start == min(starts, key=starts.get) != "half_density"
+    assert starts[fit.start] < 0.5 * starts["half_density"]
+    assert abs(fit.distance - distance) <= 1e-9
+    assert fit.stationary and distance <= clean_distance
