@@ -181,10 +181,10 @@ NOISE_SHARE = 0.5
 START_GAIN = 0.5
 
 
-def smoothed_potential(mesh: Mesh, rho, time: float) -> jax.Array:
+def smoothed_potential(mesh: Mesh, rho, t: float) -> jax.Array:
     """One implicit heat step ``(M_V + t C)⁻¹ M_V ρ`` of a vertex function (C the cotangent
     Laplacian, Eq. 4.9): it damps the components of eigenvalue κ of ``M_V⁻¹C`` by 1/(1 + tκ)
-    and keeps the M_V-weighted mean. ``time`` t ≥ 0 is in area units (t = 0: ρ itself).
+    and keeps the M_V-weighted mean. The time t ≥ 0 is in area units (t = 0: ρ itself).
 
     Example
     -------
@@ -194,13 +194,14 @@ def smoothed_potential(mesh: Mesh, rho, time: float) -> jax.Array:
     >>> bool(jnp.allclose(smoothed_potential(mesh, rho, 0.5), rho / 2, atol=1e-2))
     True
     """
-    rho = jnp.asarray(rho, jnp.float64)
-    if not time > 0:
+    rho = check_rho(mesh, rho)
+    if not (np.isfinite(t) and t >= 0):
+        raise ValueError(f"t must be a finite number ≥ 0, not {t!r}")
+    if t == 0:
         return rho
-    t = mesh.topology
     mass = vertex_areas(mesh)
-    values = (time * cotan_laplacian_values(mesh)).at[diagonal_entries(t)].add(mass)
-    return linalg.solve(scalar_pattern(t), values, mass * rho)
+    values = (t * cotan_laplacian_values(mesh)).at[diagonal_entries(mesh.topology)].add(mass)
+    return linalg.solve(scalar_pattern(mesh.topology), values, mass * rho)
 
 
 def _start_candidates(source: Mesh, target: Mesh):
@@ -472,7 +473,7 @@ def fit_curvature_potential(
         jax.debug.callback(record, loss)
         return loss
 
-    # compared by the residual's norm (the distance without regulariser), not its square
+    # compared by the residual's norm (the distance, with the regulariser rows if any)
     start, rho0 = _best_start(candidates, lambda rho: float(jnp.linalg.norm(residual(rho, None))))
     mass = vertex_areas(source) if rho_on == "vertex" else face_areas(source)
     pairs = _Pairs(jnp.arange(source.n_vertices), y, w, radius)

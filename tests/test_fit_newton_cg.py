@@ -197,6 +197,10 @@ def test_smoothed_potential_is_one_implicit_heat_step():
     np.testing.assert_array_equal(np.asarray(smoothed_potential(mesh, rho, 0.0)), rho)
     z = v[:, 2]  # −Δz = 2z on the unit sphere
     np.testing.assert_allclose(np.asarray(smoothed_potential(mesh, z, 0.5)), z / 2, atol=1e-2)
+    for bad, match in (((rho[:5], 0.1), "shape"), ((rho, -1.0), "t must be"),
+                       ((rho, np.nan), "t must be")):
+        with pytest.raises(ValueError, match=match):
+            smoothed_potential(mesh, *bad)
 
 
 def _unit_spot():
@@ -267,3 +271,27 @@ def test_noisy_spot_auto_start_ends_below_the_clean_distance():
     assert starts[fit.start] < 0.5 * starts["half_density"]
     assert abs(fit.distance - distance) <= 1e-9
     assert fit.stationary and distance <= clean_distance
+
+
+def test_best_start_replaces_eq_3_6_only_at_half_its_distance():
+    """The selection rule on given distances: the first candidate stays unless the least
+    distance is below START_GAIN (½) of its own; a probe whose spin transformation fails is
+    skipped; if all fail, a HealthError that says what to check."""
+    from qsa_jax import linalg
+    from qsa_jax.fit import START_GAIN, _best_start
+
+    def pick(*distances):
+        def value(i):
+            if distances[i] is None:
+                raise linalg.FactorizationError("not positive definite")
+            return distances[i]
+        return _best_start([(f"c{i}", i) for i in range(len(distances))], value)[0]
+
+    assert START_GAIN == 0.5
+    assert pick(1.0, 0.6, 0.55) == "c0"
+    assert pick(1.0, 0.45, 0.3) == "c2"
+    assert pick(None, 2.0, 3.0) == "c1"  # Eq. (3.6) failed: its distance counts as infinite
+    assert pick(1.0, None, 0.4) == "c2"
+    assert pick(7.0) == "c0"  # a single candidate is not evaluated
+    with pytest.raises(linalg.HealthError, match="no start"):
+        pick(None, None)
