@@ -18,8 +18,8 @@ with the default options), spot + Gaussian noise (1e-3 and 1e-2 of the radius), 
 shared pieces on that mesh: the library's default path (joint Newton, then the reduced
 Gauss–Newton ``newton_cg``), ``newton_cg`` without Newton, the all-at-once sparse Gauss–Newton
 after Newton, Levenberg–Marquardt after Newton (``--solvers`` picks rows) and optax Adam with a
-time budget, all from the same start (the library's ``init="auto"``: of Eq. 3.6, smoothed or
-not, and ρ = 0 the one of least loss), in the same run; distance, gradient ratio (``‖∇_ρ f‖``
+time budget, all from the same start (the library's ``init="auto"``: Eq. 3.6, or where it is
+noise the closest of its smoothings and ρ = 0), in the same run; distance, gradient ratio (``‖∇_ρ f‖``
 end / start), stationarity (ratio ≤ 1e-4), steps, seconds and their ratio to the first row,
 factorisations and solves (linalg counters). ``--compare-shift`` follows each ``newton_cg`` row
 with the same fit without its shifted trial eigensolves (``shifted_trials=False``).
@@ -245,9 +245,9 @@ def adam_stationary(source, target, budget_s, lr=0.02):
     pairs = _Pairs(jnp.arange(source.n_vertices), y, w / jnp.sum(w),
                    qsa.geometry.rms_radius(y, w))
     objective = _TrueObjective(source, pairs, None, {})
-    # the library's default start (init="auto"): the candidate of least loss
+    # the library's default start (init="auto"), chosen by the distance √(2 loss) as there
     _, rho = _best_start(_start_candidates(source, source.with_vertices(target)),
-                         lambda r: float(objective.value_and_gradient(r)[0]))
+                         lambda r: float(np.sqrt(2 * objective.value_and_gradient(r)[0])))
     best, g0, steps, start = adam_loop(objective.value_and_gradient, rho, budget_s, lr)
     return dict(solver="adam (baseline)", steps=steps, seconds=time.perf_counter() - start,
                 distance=float(np.sqrt(2 * best[0])), gradient_ratio=best[2] / g0,

@@ -173,8 +173,8 @@ def half_density_potential(source: Mesh, target: Mesh) -> jax.Array:
 #: of h̄² (h̄ the source's mean edge length)
 START_SMOOTHING = (4.0, 16.0, 64.0, 256.0)
 #: the share of Eq. (3.6)'s norm that one heat step at ``START_SMOOTHING[0]`` must remove for
-#: ``init="auto"`` to probe other starts (0.18–0.38 on smooth spot and blub targets, 0.45–0.92
-#: on wolf's thin limbs, 0.94–0.98 on noisy targets)
+#: ``init="auto"`` to probe other starts (0.18–0.70 on smooth spot and blub targets, 0.45–0.92
+#: on wolf round trips, 0.94–0.98 on noisy spot and on wolf0 → wolf1)
 NOISE_SHARE = 0.5
 #: the distance ratio to Eq. (3.6) below which a probe replaces it as the start (noisy spot:
 #: 0.34 and 0.16; smooth targets, whatever their share: ≥ 0.8, docs/numerics.md)
