@@ -52,6 +52,7 @@ from .geometry import (
     apply_cotan_laplacian,
     cotan_laplacian_values,
     cotan_weights,
+    edge_lengths,
     face_areas,
     face_normals,
     mean_curvature_half_density,
@@ -67,8 +68,8 @@ from ._newton import (DampedNormalEquations, backtrack, constrained_gauss_newton
 from ._eigen_tangent import rho_jacobian
 from ._patterns import diagonal_entries, scalar_pattern
 from .mesh import Mesh, MeshError, as_mesh, require_sphere
-from .spin import (CONVENTIONS, poisson_rhs, scale_to_poisson_target, spin_transform,
-                   transform_edges, transformed_edge_jacobian)
+from .spin import (CONVENTIONS, normalize_rho, poisson_rhs, scale_to_poisson_target,
+                   spin_transform, transform_edges, transformed_edge_jacobian)
 
 __all__ = [
     "FitResult",
@@ -210,13 +211,11 @@ def _start_candidates(source: Mesh, target: Mesh):
     M_V-norm (mean removed), i.e. its energy lies at the mesh's own scale (Eq. 3.6
     differentiates the target twice, which amplifies noise in it by h̄⁻²). Then also Eq. (3.6)
     smoothed at each :data:`START_SMOOTHING` time, and ρ = 0, as probes."""
-    edges = np.asarray(source.topology.edges)
-    x = np.asarray(source.vertices)
-    h2 = float(np.mean(np.sum((x[edges[:, 0]] - x[edges[:, 1]]) ** 2, axis=1)))
+    h2 = float(jnp.mean(edge_lengths(source) ** 2))
     raw = half_density_potential(source, target)
     first = smoothed_potential(source, raw, START_SMOOTHING[0] * h2)
     mass = vertex_areas(source)
-    norm = lambda r: jnp.sqrt(mass @ (r - mass @ r / jnp.sum(mass)) ** 2)  # noqa: E731
+    norm = lambda r: jnp.sqrt(mass @ normalize_rho(source, r) ** 2)  # noqa: E731
     if not float(norm(raw - first)) > NOISE_SHARE * float(norm(raw)):
         return [("half_density", raw)]
     return [("half_density", raw)] + [(f"half_density smoothed at t = {c:g} h̄²",
@@ -427,9 +426,12 @@ def fit_curvature_potential(
         if init not in ("auto", "half_density", "zero"):
             raise ValueError(f"init must be 'auto', 'half_density', 'zero' or an array, not "
                              f"{init!r}")
-        candidates = (_start_candidates(source, target) if init == "auto" else
-                      [("half_density", half_density_potential(source, target))]
-                      if init == "half_density" else [("zero", jnp.zeros(source.n_vertices))])
+        if init == "auto":
+            candidates = _start_candidates(source, target)
+        elif init == "half_density":
+            candidates = [("half_density", half_density_potential(source, target))]
+        else:
+            candidates = [("zero", jnp.zeros(source.n_vertices))]
         if rho_on == "face":  # the corner mean of the vertex values
             candidates = [(k, jnp.mean(r[source.faces], axis=1)) for k, r in candidates]
     else:
